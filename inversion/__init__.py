@@ -1,0 +1,1 @@
+"""Inversion of (eta_a, eta_f, mu_g) against measured avalanche velocity profiles."""
