@@ -1,0 +1,268 @@
+"""Parameters of the model, split into differentiable leaves and static configuration.
+
+``Params`` holds every number that may be differentiated, batched with ``vmap`` or changed in
+time by a schedule (stiffness, strength, friction, damping, slope). It is a PyTree
+(``NamedTuple``) of scalars. ``Config`` holds everything that fixes array shapes or compiled
+code (particle count, neighbour capacity, time step, dtype, damping mode): it is a frozen,
+hashable dataclass, passed as a static argument; changing it recompiles.
+
+All quantities are SI. 2D disks are cylinders of unit length (1 m), so forces are per metre of
+depth. Defaults are the paper's Table 1 (Ligneau, Sovilla & Gaume) and MODEL.md.
+
+The aggregation and fragmentation numbers (paper Eqs 3 and 4) map to the bond formation force
+F_a and the bond tensile strength sigma_b through a reference depth-averaged stress <sigma>::
+
+    eta_a = <sigma> * A_bar / F_a,   eta_f = <sigma> / sigma_b,   A_bar = 2 r_bar * 1 m.
+
+snowjax computes <sigma> *from the set-up* (not measured and iterated as the paper did): for a
+lithostatic column the base normal stress is the flow's weight per length,
+``P_base = M g cos(theta) / L``, and the depth average of a linearly increasing stress is
+``P_base / 2`` (:func:`reference_stress`). With the default set-up this is about 4.7 kPa. The
+value used is stored in every result so that a different choice can be compared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = [
+    "Params",
+    "Config",
+    "LinearRamp",
+    "reference_stress",
+    "cohesion_from_eta",
+    "eta_from_cohesion",
+    "validate_params",
+    "ParameterError",
+]
+
+
+class ParameterError(ValueError):
+    """A parameter or configuration value is outside what the model allows."""
+
+
+class Params(NamedTuple):
+    """Differentiable model parameters (scalars; arrays of equal shape under ``vmap``).
+
+    Attributes:
+      youngs_modulus: particle Young's modulus E [Pa]; k_n = E * 2 min(r_i, r_j) / (r_i + r_j).
+      bond_youngs_modulus: bond Young's modulus E_b [Pa]; kb_n = E_b / (r_i + r_j) [Pa/m].
+      stiffness_ratio: kappa = k_n / k_s (PFC's normal-to-shear ratio), also for bonds [-].
+      friction: particle-particle Coulomb coefficient mu_p [-].
+      ground_friction: particle-ground Coulomb coefficient mu_g [-], in [0, 1].
+      damping_normal: normal dashpot critical-damping ratio beta_n [-], in [0, 1).
+      damping_shear: shear dashpot critical-damping ratio beta_s [-], in [0, 1).
+      bond_force: aggregation threshold F_a [N]: a bond forms when F_c > F_a.
+      bond_strength: bond tensile strength sigma_b [Pa].
+      shear_strength_ratio: tau_b / sigma_b [-] (paper: 0.5).
+      gravity: |g| [m s-2].
+      slope: slope angle theta [rad]; gravity is (g sin theta, -g cos theta) in the slope frame.
+    """
+
+    youngs_modulus: float = 1.0e6
+    bond_youngs_modulus: float = 1.0e6
+    stiffness_ratio: float = 0.5
+    friction: float = 0.5
+    ground_friction: float = 0.5
+    damping_normal: float = 0.5
+    damping_shear: float = 0.5
+    bond_force: float = 3.8e3
+    bond_strength: float = 4.7e2
+    shear_strength_ratio: float = 0.5
+    gravity: float = 9.81
+    slope: float = math.radians(25.0)
+
+    def at(self, time):  # noqa: ARG002 - same interface as schedules
+        """Parameters at simulated time ``time`` [s]: constant parameters ignore it."""
+        return self
+
+    def astype(self, dtype) -> Params:
+        return Params(*(jnp.asarray(v, dtype) for v in self))
+
+
+class LinearRamp(NamedTuple):
+    """Parameters changing linearly from ``start`` to ``end`` over ``[t0, t1]`` (paper Fig 10).
+
+    Before ``t0`` the parameters are ``start``, after ``t1`` they are ``end``. Each field is
+    interpolated linearly in its own units (the paper ramps sigma_b, F_a and mu_g linearly).
+    """
+
+    start: Params
+    end: Params
+    t0: float
+    t1: float
+
+    def at(self, time) -> Params:
+        s = jnp.clip((time - self.t0) / (self.t1 - self.t0), 0.0, 1.0)
+        return Params(*(a + s * (b - a) for a, b in zip(self.start, self.end, strict=True)))
+
+    def astype(self, dtype) -> LinearRamp:
+        return LinearRamp(
+            self.start.astype(dtype),
+            self.end.astype(dtype),
+            jnp.asarray(self.t0, dtype),
+            jnp.asarray(self.t1, dtype),
+        )
+
+
+_DP_MODES = (0, 1, 2, 3)
+_GROUND_MASS = ("harmonic", "ball")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static configuration: shapes, time step, numerics. Hashable; changing it recompiles.
+
+    Attributes:
+      length: period of the domain along the slope, L [m].
+      height: height of the initial packing region, H [m] (no top boundary during the flow).
+      r_min, r_max: flowing-disk radii, uniform in [r_min, r_max] [m].
+      ground_radius: radius of the fixed ground disks r_g [m]; length must be a multiple of 2 r_g.
+      volume_fraction: target packing fraction of the initial column [-].
+      n_particles: number of flowing disks; None picks it from the volume fraction (~1300).
+      density: particle density [kg m-3].
+      dt: time step [s]; must be below :func:`snowjax.stability.critical_time_step`.
+      skin: neighbour-list skin [m]; cutoff = 2 r_max + skin.
+      capacity_multiplier: neighbour-list head room on allocation.
+      dp_mode: PFC dashpot mode. 0: full normal and shear dashpots; 1: normal dashpot may not
+        make the total normal force tensile; 2: as 0, but the shear dashpot is inactive while the
+        contact slides; 3: both restrictions. Default 2: the normal dashpot is complete, so a
+        head-on collision has e = exp(-beta pi / sqrt(1 - beta^2)) exactly (tested), and a
+        sliding contact transmits exactly mu F_n (Coulomb), as PFC's slip-limited shear dashpot.
+      ground_damping_mass: mass used in the dashpot of a ground contact. "harmonic": PFC read
+        literally, ground disks are balls of the same density held fixed, m_c = m_i m_g/(m_i+m_g);
+        "ball": m_c = m_i (a stiffer-damped choice; moves the slip velocity by 1-2 m/s).
+      dtype: "float32" or "float64".
+      rebuild_safety: the neighbour list is rebuilt once the displacement criterion reaches
+        (1 - rebuild_safety) * skin; reaching the full skin is flagged as an error.
+    """
+
+    length: float = 3.2
+    height: float = 2.5
+    r_min: float = 0.032
+    r_max: float = 0.048
+    ground_radius: float = 0.04
+    volume_fraction: float = 0.85
+    n_particles: int | None = None
+    density: float = 500.0
+    dt: float = 1.0e-4
+    skin: float = 0.024
+    capacity_multiplier: float = 1.5
+    dp_mode: int = 2
+    ground_damping_mass: str = "harmonic"
+    dtype: str = "float32"
+    rebuild_safety: float = 0.25
+
+    def __post_init__(self):
+        def positive(name):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ParameterError(f"Config.{name} must be a positive finite number, got {v!r}")
+
+        for name in ("length", "height", "r_min", "r_max", "ground_radius", "density", "dt",
+                     "skin", "capacity_multiplier"):
+            positive(name)
+        if self.r_max < self.r_min:
+            raise ParameterError(
+                f"Config.r_max ({self.r_max}) must be >= Config.r_min ({self.r_min})"
+            )
+        if not 0.0 < self.volume_fraction <= 0.9:
+            raise ParameterError(
+                f"Config.volume_fraction must be in (0, 0.9], got {self.volume_fraction}"
+            )
+        if self.n_particles is not None and int(self.n_particles) <= 0:
+            raise ParameterError(f"Config.n_particles must be positive, got {self.n_particles}")
+        ratio = self.length / (2.0 * self.ground_radius)
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ParameterError(
+                f"Config.length ({self.length} m) must be an integer multiple of the ground-disk "
+                f"diameter 2 r_g = {2 * self.ground_radius} m so that the ground row is periodic"
+            )
+        if self.dp_mode not in _DP_MODES:
+            raise ParameterError(f"Config.dp_mode must be one of {_DP_MODES}, got {self.dp_mode}")
+        if self.ground_damping_mass not in _GROUND_MASS:
+            raise ParameterError(
+                f"Config.ground_damping_mass must be one of {_GROUND_MASS}, "
+                f"got {self.ground_damping_mass!r}"
+            )
+        if self.dtype not in ("float32", "float64"):
+            raise ParameterError(f"Config.dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if not 0.0 <= self.rebuild_safety < 1.0:
+            raise ParameterError(
+                f"Config.rebuild_safety must be in [0, 1), got {self.rebuild_safety}"
+            )
+
+    @property
+    def r_mean(self) -> float:
+        return 0.5 * (self.r_min + self.r_max)
+
+    @property
+    def cutoff(self) -> float:
+        return 2.0 * self.r_max + self.skin
+
+    @property
+    def n_ground(self) -> int:
+        return int(round(self.length / (2.0 * self.ground_radius)))
+
+    def replace(self, **changes) -> Config:
+        return dataclasses.replace(self, **changes)
+
+
+def reference_stress(total_mass: float, config: Config, params: Params = Params()) -> float:
+    """Depth-averaged lithostatic stress <sigma> = M g cos(theta) / (2 L) [Pa].
+
+    Args:
+      total_mass: mass of the flowing disks per metre of depth [kg].
+    """
+    return float(total_mass * params.gravity * math.cos(float(params.slope)) / (2.0 * config.length))
+
+
+def cohesion_from_eta(eta_a, eta_f, sigma_ref: float, r_mean: float):
+    """(eta_a, eta_f) -> (F_a [N], sigma_b [Pa]) through paper Eqs 3-4 (differentiable).
+
+    Raises ParameterError for eta outside (0, inf) when called with concrete values.
+    """
+    for name, v in (("eta_a", eta_a), ("eta_f", eta_f)):
+        try:
+            fv = float(v)
+        except (TypeError, ValueError):  # traced value: no check possible
+            continue
+        if not (fv > 0 and math.isfinite(fv)):
+            raise ParameterError(f"{name} must be in (0, inf), got {v!r}")
+    area = 2.0 * r_mean
+    return sigma_ref * area / eta_a, sigma_ref / eta_f
+
+
+def eta_from_cohesion(bond_force, bond_strength, sigma_ref: float, r_mean: float):
+    """(F_a, sigma_b) -> (eta_a, eta_f); inverse of :func:`cohesion_from_eta`."""
+    return sigma_ref * 2.0 * r_mean / bond_force, sigma_ref / bond_strength
+
+
+def validate_params(p: Params) -> None:
+    """Raise ParameterError naming the first impossible value (concrete parameters only)."""
+    rules = {
+        "youngs_modulus": (lambda v: v > 0, "> 0 Pa"),
+        "bond_youngs_modulus": (lambda v: v > 0, "> 0 Pa"),
+        "stiffness_ratio": (lambda v: v > 0, "> 0"),
+        "friction": (lambda v: 0 <= v <= 10, "in [0, 10]"),
+        "ground_friction": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+        "damping_normal": (lambda v: 0 <= v < 1, "in [0, 1)"),
+        "damping_shear": (lambda v: 0 <= v < 1, "in [0, 1)"),
+        "bond_force": (lambda v: v > 0, "> 0 N"),
+        "bond_strength": (lambda v: v > 0, "> 0 Pa"),
+        "shear_strength_ratio": (lambda v: v > 0, "> 0"),
+        "gravity": (lambda v: v >= 0, ">= 0 m s-2"),
+        "slope": (lambda v: -math.pi / 2 < v < math.pi / 2, "in (-pi/2, pi/2) rad"),
+    }
+    for name, (ok, allowed) in rules.items():
+        v = getattr(p, name)
+        try:
+            fv = float(v)
+        except (TypeError, ValueError):
+            continue
+        if not math.isfinite(fv) or not ok(fv):
+            raise ParameterError(f"Params.{name} must be {allowed}, got {v!r}")

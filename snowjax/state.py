@@ -1,0 +1,106 @@
+"""PyTree state of a simulation and the particle system it runs on.
+
+Shapes: N = flowing disks + ground disks (flowing first, ground last), C = neighbour-list
+capacity (pair slots). Pair slot k joins disks ``pairs[0, k] < pairs[1, k]``; empty slots hold
+index N in both rows.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = ["System", "ContactHistory", "State", "ErrorCode", "describe_error"]
+
+
+class System(NamedTuple):
+    """Per-particle constants (arrays, not differentiated).
+
+    radius [N] m; mass [N] kg (per metre of depth); inertia [N] kg m2 (m r^2 / 2);
+    mobile [N] bool (False for the fixed ground disks).
+    """
+
+    radius: Any
+    mass: Any
+    inertia: Any
+    mobile: Any
+
+    @property
+    def n_mobile(self) -> int:
+        return int(jnp.sum(self.mobile))
+
+
+class ContactHistory(NamedTuple):
+    """Per-pair-slot history [C]: it lives with the contact and survives neighbour rebuilds.
+
+    shear: linear-contact shear spring force F_s [N] along the tangent t = (-n_y, n_x).
+    bond: bond state in [0, 1] (exact rule: 0 or 1).
+    bond_normal: bond normal force Fb_n [N] (compression positive).
+    bond_shear: bond shear force Fb_s [N].
+    bond_moment: bond moment M_b acting on the lower-index disk [N m].
+    """
+
+    shear: Any
+    bond: Any
+    bond_normal: Any
+    bond_shear: Any
+    bond_moment: Any
+
+    @classmethod
+    def zeros(cls, capacity: int, dtype) -> ContactHistory:
+        z = jnp.zeros((capacity,), dtype)
+        return cls(z, z, z, z, z)
+
+
+class State(NamedTuple):
+    """Dynamic state.
+
+    position [N,2] m (x in [0, L)); velocity [N,2] m s-1 (at the half step, leapfrog);
+    angular_velocity [N] rad s-1; history: ContactHistory [C]; neighbors: jax-md NeighborList
+    (``neighbors.idx`` [2, C] are the pair slots); displacement [N,2] m since the last rebuild
+    (unwrapped); band [N] int32 height band of each disk at the last rebuild; time [] s;
+    step [] int; error [] int32 bit set of :class:`ErrorCode`; criterion [] m, the largest
+    neighbour-list displacement criterion seen since the last check.
+    """
+
+    position: Any
+    velocity: Any
+    angular_velocity: Any
+    history: ContactHistory
+    neighbors: Any
+    displacement: Any
+    band: Any
+    time: Any
+    step: Any
+    error: Any
+    criterion: Any
+
+    @property
+    def pairs(self):
+        return self.neighbors.idx
+
+
+class ErrorCode:
+    """Bits of ``State.error``; checked on the host between compiled chunks."""
+
+    NAN = 1
+    OVERLAP = 2
+    NEIGHBOR_OVERFLOW = 4
+    STALE_NEIGHBORS = 8
+    BOND_LOST = 16
+    CONTACT_LOST = 32
+
+    NAMES = {
+        NAN: "non-finite position or velocity (NaN/inf)",
+        OVERLAP: "runaway overlap (> 50 % of r_min): time step too large or forces exploding",
+        NEIGHBOR_OVERFLOW: "neighbour-list or cell-list capacity overflow",
+        STALE_NEIGHBORS: "displacement exceeded the neighbour skin between rebuilds",
+        BOND_LOST: "a bonded pair left the neighbour cutoff (bond would be dropped)",
+        CONTACT_LOST: "a touching pair was missing after a neighbour rebuild",
+    }
+
+
+def describe_error(code: int) -> str:
+    names = [txt for bit, txt in ErrorCode.NAMES.items() if int(code) & bit]
+    return "; ".join(names) if names else "no error"
