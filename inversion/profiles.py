@@ -1,0 +1,926 @@
+"""Field velocity profiles: the schema, the importer, and the files.
+
+A :class:`VelocityProfile` is one measured (or reconstructed) velocity profile of an avalanche's
+dense basal layer: heights above ground [K] m, mean velocity [K] m/s and its spread [K] m/s (one
+standard deviation over the averaging window), plus the metadata that says where the numbers came
+from. Every profile must say its ``source`` (a citation) and its ``method`` ("digitised from Fig
+9a with WebPlotDigitizer", "reconstructed from the paper's text, not measured", ...), and carries a
+free-text ``provenance`` into every result made from it.
+
+Two file formats, chosen by extension (the schema is described in ``data/README.md``):
+
+* ``.csv``: metadata as ``# key: value`` comment lines before the header (a long value continues
+  on lines that start with ``#`` and two or more spaces), then the header
+  ``height_m,velocity_m_s,velocity_std_m_s`` and one row per height. Heights strictly increasing.
+* ``.nc``: an xarray/netCDF Dataset with coordinate ``height`` and variables ``velocity`` and
+  ``velocity_std`` (CF ``units``/``long_name``), the metadata as global attributes.
+
+The importer also reads a plain CSV digitised by a user (two or three columns, no metadata), with
+the metadata given as keyword arguments::
+
+    prof = load_profile("fig9a.csv", method="digitised from Fig 9a with WebPlotDigitizer",
+                        source="Ligneau, Sovilla & Gaume, Fig 9a", default_std=1.0)
+
+and, from the command line, replaces a default profile in one command::
+
+    python -m inversion.profiles import fig9a.csv --name front --avalanche 20173032 \\
+        --window 51.8 52.3 --dense-height 2.25 --default-std 1.0 \\
+        --method "digitised from Fig 9a with WebPlotDigitizer" \\
+        --source "Ligneau, Sovilla & Gaume, Fig 9a" --licence "CC BY 4.0" \\
+        --out data/vdls_20173032_front.csv
+
+Every malformed input raises :class:`ProfileError` (a ``ValueError``) naming the problem, where it
+is (file and line, or row), and what is allowed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import math
+import re
+import sys
+import textwrap
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "CSV_COLUMNS",
+    "DATA_DIR",
+    "DEFAULT_PROFILES",
+    "REQUIRED_METADATA",
+    "SCHEMA",
+    "ProfileError",
+    "VelocityProfile",
+    "from_dataset",
+    "load_default",
+    "load_profile",
+    "save_profile",
+    "to_csv_text",
+]
+
+SCHEMA = "snowjax-velocity-profile/1"
+"""Schema tag written into every file (``# schema:`` line / ``schema`` attribute)."""
+
+CSV_COLUMNS = ("height_m", "velocity_m_s", "velocity_std_m_s")
+"""The canonical CSV header, in order."""
+
+REQUIRED_METADATA = ("source", "method")
+"""Metadata keys every profile must carry (non-empty)."""
+
+_TEXT_KEYS = ("name", "avalanche", "source", "method", "licence", "provenance")
+_FLOAT_KEYS = ("t_start_s", "t_end_s", "dense_height_m")
+_KNOWN_KEYS = ("schema", *_TEXT_KEYS, *_FLOAT_KEYS)
+# Attributes a netCDF file may carry that are file bookkeeping, not profile metadata.
+_BOOKKEEPING_ATTRS = ("Conventions", "history", "title")
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+"""The repository's ``data/`` folder, where the default profiles live."""
+
+DEFAULT_PROFILES = {
+    "front": DATA_DIR / "vdls_20173032_front.csv",
+    "tail": DATA_DIR / "vdls_20173032_tail.csv",
+}
+"""The default front/tail pair of avalanche #20173032 (reconstructed from the paper's text)."""
+
+_SUFFIXES = (".csv", ".nc")
+
+# Column names accepted by the importer (after normalisation: lower case, units in brackets
+# removed, spaces and hyphens turned into underscores).
+_COLUMN_ALIASES = {
+    "height": ("height_m", "height", "z", "z_m", "y", "y_m"),
+    "velocity": ("velocity_m_s", "velocity", "u", "u_m_s", "v", "v_m_s"),
+    "velocity_std": (
+        "velocity_std_m_s",
+        "velocity_std",
+        "std",
+        "std_m_s",
+        "u_std",
+        "u_std_m_s",
+        "sigma",
+        "sd",
+    ),
+}
+
+_ALIAS_TO_COLUMN = {a: canon for canon, aliases in _COLUMN_ALIASES.items() for a in aliases}
+
+_KEY_LINE = re.compile(r"^#\s*([A-Za-z_][A-Za-z0-9_]*)\s*:(.*)$")
+_CONTINUATION_LINE = re.compile(r"^#\s{2,}(\S.*)$")
+_EXTRA_KEY = re.compile(r"^[a-z_][a-z0-9_]*$")
+_WRAP_WIDTH = 96
+
+
+class ProfileError(ValueError):
+    """A velocity-profile file or array is malformed; the message says what, where, and what is
+    allowed."""
+
+
+def _normalise_text(value: str) -> str:
+    """Collapse every run of whitespace (newlines included) to one space, strip the ends."""
+    return " ".join(str(value).split())
+
+
+def _validate_arrays(
+    height: np.ndarray,
+    velocity: np.ndarray,
+    velocity_std: np.ndarray,
+    where: Any,
+    context: str,
+) -> None:
+    """Check the three columns; ``where(i)`` names row ``i`` (a file line, or a row index)."""
+    for label, arr in (("height", height), ("velocity", velocity), ("velocity_std", velocity_std)):
+        if arr.ndim != 1:
+            raise ProfileError(f"{context}: {label} must be 1-D [K], got shape {arr.shape}")
+    k = height.shape[0]
+    if velocity.shape[0] != k or velocity_std.shape[0] != k:
+        raise ProfileError(
+            f"{context}: height, velocity and velocity_std must have one length K, got "
+            f"{height.shape[0]}, {velocity.shape[0]}, {velocity_std.shape[0]}"
+        )
+    if k == 0:
+        raise ProfileError(
+            f"{context}: empty profile (no data rows); at least one height is required"
+        )
+    for label, arr in (("height", height), ("velocity", velocity), ("velocity_std", velocity_std)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            i = int(bad[0])
+            x = float(arr[i])
+            raise ProfileError(
+                f"{context}, {where(i)}: {label} is {x!r} (NaN/inf); only finite numbers "
+                f"are allowed ({bad.size} non-finite value(s) in {label})"
+            )
+    bad = np.flatnonzero(height < 0)
+    if bad.size:
+        i = int(bad[0])
+        x = float(height[i])
+        raise ProfileError(
+            f"{context}, {where(i)}: negative height {x!r} m; heights are above ground "
+            "and must be >= 0"
+        )
+    bad = np.flatnonzero(velocity_std < 0)
+    if bad.size:
+        i = int(bad[0])
+        x = float(velocity_std[i])
+        raise ProfileError(
+            f"{context}, {where(i)}: negative spread velocity_std = {x!r} m/s; "
+            "a standard deviation must be >= 0"
+        )
+    if k > 1:
+        step = np.diff(height)
+        dup = np.flatnonzero(step == 0)
+        if dup.size:
+            i = int(dup[0]) + 1
+            raise ProfileError(
+                f"{context}, {where(i)}: duplicate height {float(height[i])!r} m (also at "
+                f"{where(i - 1)}); each height may appear once"
+            )
+        uns = np.flatnonzero(step < 0)
+        if uns.size:
+            i = int(uns[0]) + 1
+            x, x_prev = float(height[i]), float(height[i - 1])
+            raise ProfileError(
+                f"{context}, {where(i)}: heights are unsorted ({x!r} m after "
+                f"{x_prev!r} m); heights must be strictly increasing (sort the rows by "
+                "height, or pass sort=True / --sort)"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class VelocityProfile:
+    """One velocity profile of the dense basal layer, with its provenance.
+
+    Attributes:
+      height: [K] m, height above ground, >= 0, strictly increasing.
+      velocity: [K] m/s, mean downslope velocity over the averaging window.
+      velocity_std: [K] m/s, >= 0, its spread (one standard deviation).
+      source: citation of where the numbers come from (required, non-empty).
+      method: how they were obtained, e.g. "digitised from Fig 1b" or "reconstructed from the
+        paper's text, not measured" (required, non-empty).
+      name: short label ("front", "tail").
+      avalanche: avalanche id, e.g. "20173032" (Vallee de la Sionne).
+      licence: terms under which the numbers may be used.
+      provenance: free text: every fact and assumption that made the numbers.
+      window: (t_start, t_end) s, the averaging window, or None if unknown.
+      dense_height_m: m, top of the dense layer (the misfit compares heights <= this), or None.
+      extra: further ``(key, value)`` metadata pairs, kept through file round trips.
+
+    Text fields are whitespace-normalised (runs of spaces/newlines become one space). Arrays are
+    stored as read-only float64 numpy arrays. The constructor validates and raises
+    :class:`ProfileError` on bad input.
+    """
+
+    height: np.ndarray
+    velocity: np.ndarray
+    velocity_std: np.ndarray
+    source: str
+    method: str
+    name: str = ""
+    avalanche: str = ""
+    licence: str = ""
+    provenance: str = ""
+    window: tuple[float, float] | None = None
+    dense_height_m: float | None = None
+    extra: tuple[tuple[str, str], ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        context = f"velocity profile {self.name!r}" if self.name else "velocity profile"
+        arrays = {}
+        for label in ("height", "velocity", "velocity_std"):
+            try:
+                arr = np.array(getattr(self, label), dtype=np.float64)
+            except (TypeError, ValueError) as err:
+                raise ProfileError(f"{context}: {label} is not numeric: {err}") from None
+            arr.setflags(write=False)
+            arrays[label] = arr
+            object.__setattr__(self, label, arr)
+        _validate_arrays(
+            arrays["height"],
+            arrays["velocity"],
+            arrays["velocity_std"],
+            lambda i: f"row {i}",
+            context,
+        )
+        for key in _TEXT_KEYS:
+            object.__setattr__(self, key, _normalise_text(getattr(self, key)))
+        missing = [k for k in REQUIRED_METADATA if not getattr(self, k)]
+        if missing:
+            raise ProfileError(
+                f"{context}: missing required metadata {', '.join(repr(k) for k in missing)} "
+                f"(required keys: {', '.join(REQUIRED_METADATA)}, each a non-empty text)"
+            )
+        if self.window is not None:
+            try:
+                t0, t1 = (float(t) for t in self.window)
+            except (TypeError, ValueError):
+                raise ProfileError(
+                    f"{context}: window must be (t_start, t_end) in s, got {self.window!r}"
+                ) from None
+            if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
+                raise ProfileError(
+                    f"{context}: window (t_start, t_end) = ({t0!r}, {t1!r}) s must be finite "
+                    "with t_end > t_start"
+                )
+            object.__setattr__(self, "window", (t0, t1))
+        if self.dense_height_m is not None:
+            try:
+                dh = float(self.dense_height_m)
+            except (TypeError, ValueError):
+                dh = math.nan
+            if not (math.isfinite(dh) and dh > 0):
+                raise ProfileError(
+                    f"{context}: dense_height_m = {self.dense_height_m!r} must be a number of "
+                    "metres, finite and > 0"
+                )
+            object.__setattr__(self, "dense_height_m", dh)
+        extra = []
+        for pair in self.extra:
+            try:
+                key, value = pair
+            except (TypeError, ValueError):
+                raise ProfileError(
+                    f"{context}: extra metadata must be (key, value) pairs, got {pair!r}"
+                ) from None
+            if not _EXTRA_KEY.match(str(key)) or key in _KNOWN_KEYS:
+                raise ProfileError(
+                    f"{context}: extra metadata key {key!r} must be a lower-case identifier "
+                    f"other than the schema keys {', '.join(_KNOWN_KEYS)}"
+                )
+            extra.append((str(key), _normalise_text(value)))
+        object.__setattr__(self, "extra", tuple(extra))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, VelocityProfile):
+            return NotImplemented
+        return (
+            all(
+                np.array_equal(getattr(self, k), getattr(other, k))
+                for k in ("height", "velocity", "velocity_std")
+            )
+            and self.metadata() == other.metadata()
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def size(self) -> int:
+        """K, the number of heights."""
+        return int(self.height.shape[0])
+
+    def metadata(self) -> dict[str, Any]:
+        """All metadata as one flat dict with the file keys (``t_start_s``, ``t_end_s``, ...);
+        unset optional entries are left out."""
+        meta: dict[str, Any] = {}
+        for key in _TEXT_KEYS:
+            if getattr(self, key):
+                meta[key] = getattr(self, key)
+        if self.window is not None:
+            meta["t_start_s"], meta["t_end_s"] = self.window
+        if self.dense_height_m is not None:
+            meta["dense_height_m"] = self.dense_height_m
+        meta.update(self.extra)
+        return meta
+
+    def to_dataset(self):
+        """The profile as an ``xarray.Dataset``: coordinate ``height`` [K] m, variables
+        ``velocity`` and ``velocity_std`` [K] m s-1, CF ``units``/``long_name`` on each, and the
+        metadata (plus ``schema``, ``Conventions`` and ``history``) as global attributes."""
+        import xarray as xr
+
+        attrs: dict[str, Any] = {
+            "Conventions": "CF-1.8",
+            "title": f"velocity profile {self.name}".strip(),
+            "history": f"written by inversion.profiles (snowjax {_package_version()})",
+            "schema": SCHEMA,
+        }
+        attrs.update(self.metadata())
+        return xr.Dataset(
+            data_vars={
+                "velocity": (
+                    "height",
+                    np.array(self.velocity),
+                    {"units": "m s-1", "long_name": "mean downslope velocity of the flow"},
+                ),
+                "velocity_std": (
+                    "height",
+                    np.array(self.velocity_std),
+                    {
+                        "units": "m s-1",
+                        "long_name": "standard deviation of the velocity over the averaging window",
+                    },
+                ),
+            },
+            coords={
+                "height": (
+                    "height",
+                    np.array(self.height),
+                    {"units": "m", "long_name": "height above ground", "positive": "up"},
+                )
+            },
+            attrs=attrs,
+        )
+
+
+def _package_version() -> str:
+    try:
+        from snowjax import __version__
+    except ImportError:  # pragma: no cover - snowjax is in the same tree
+        return "unknown"
+    return str(__version__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+def _normalise_column(name: str) -> str:
+    name = name.strip().strip("'\"").lower()
+    name = re.sub(r"[\(\[].*?[\)\]]", "", name).strip()
+    return re.sub(r"[\s\-/]+", "_", name)
+
+
+def _map_columns(names: Sequence[str], where: str) -> list[str]:
+    """Map file column names to ``height``/``velocity``/``velocity_std``."""
+    allowed = "; ".join(f"{k}: {', '.join(v)}" for k, v in _COLUMN_ALIASES.items())
+    mapped: list[str] = []
+    for raw in names:
+        canon = _ALIAS_TO_COLUMN.get(_normalise_column(raw))
+        if canon is None:
+            raise ProfileError(
+                f"{where}: unrecognised column {raw.strip()!r}; allowed names are ({allowed}); "
+                "or name the file's columns in order with columns=(...) / --columns"
+            )
+        if canon in mapped:
+            raise ProfileError(f"{where}: two columns mean {canon!r} (columns: {list(names)})")
+        mapped.append(canon)
+    missing = [c for c in ("height", "velocity") if c not in mapped]
+    if missing:
+        raise ProfileError(
+            f"{where}: missing column(s) {', '.join(missing)} (found {list(names)}); the header "
+            f"must name height and velocity, optionally velocity_std ({allowed})"
+        )
+    return mapped
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_csv_raw(path: Path, columns: Sequence[str] | None):
+    """Parse a CSV file into (metadata {key: (value, line)}, mapped column names,
+    {column: float array}, line numbers)."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as err:
+        raise ProfileError(f"{path}: cannot read file: {err}") from None
+    meta: dict[str, tuple[str, int]] = {}
+    last_key: str | None = None
+    mapped: list[str] | None = None
+    header_names: list[str] | None = None
+    rows: list[tuple[int, list[str]]] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.rstrip()
+        if not line.strip():
+            continue
+        if line.lstrip().startswith("#"):
+            if mapped is not None:
+                continue  # comments after the header are free notes
+            cont = _CONTINUATION_LINE.match(line)
+            if cont and last_key is not None:
+                value, first = meta[last_key]
+                meta[last_key] = (f"{value} {cont.group(1).strip()}".strip(), first)
+                continue
+            key_match = _KEY_LINE.match(line.lstrip())
+            if key_match:
+                key = key_match.group(1).lower()
+                if key in meta:
+                    raise ProfileError(
+                        f"{path}, line {lineno}: metadata key {key!r} given twice (first on "
+                        f"line {meta[key][1]}); each key may appear once"
+                    )
+                meta[key] = (key_match.group(2).strip(), lineno)
+                last_key = key
+            else:
+                last_key = None  # a free comment
+            continue
+        fields = next(csv.reader([line]))
+        if mapped is None:
+            if columns is not None:
+                mapped = _map_columns(list(columns), f"{path}: columns={list(columns)!r}")
+                header_names = list(columns)
+                if all(_is_number(f) for f in fields):
+                    rows.append((lineno, fields))  # headerless: this is data
+                continue  # a header line, replaced by `columns`
+            if all(_is_number(f) for f in fields):
+                raise ProfileError(
+                    f"{path}, line {lineno}: no header line (the first non-comment line is "
+                    f"numeric: {line.strip()!r}); add the header "
+                    f"'{','.join(CSV_COLUMNS)}' (the std column is optional) or name the "
+                    "columns in order with columns=(...) / --columns, e.g. "
+                    "columns=('velocity', 'height') for a WebPlotDigitizer export"
+                )
+            mapped = _map_columns(fields, f"{path}, line {lineno} (header)")
+            header_names = [f.strip() for f in fields]
+            continue
+        rows.append((lineno, fields))
+    if mapped is None:
+        raise ProfileError(
+            f"{path}: empty profile (no header and no data rows); expected the header "
+            f"'{','.join(CSV_COLUMNS)}' followed by one row per height"
+        )
+    values = {c: np.empty(len(rows)) for c in mapped}
+    for r, (lineno, fields) in enumerate(rows):
+        if len(fields) != len(mapped):
+            raise ProfileError(
+                f"{path}, line {lineno}: {len(fields)} comma-separated field(s), expected "
+                f"{len(mapped)} ({', '.join(header_names or mapped)})"
+            )
+        for c, name, text in zip(mapped, header_names or mapped, fields, strict=True):
+            try:
+                values[c][r] = float(text)
+            except ValueError:
+                raise ProfileError(
+                    f"{path}, line {lineno}: non-numeric value {text.strip()!r} in column "
+                    f"{name!r}; values must be decimal numbers (m for heights, m/s for "
+                    "velocities)"
+                ) from None
+    lines = np.array([lineno for lineno, _ in rows], dtype=int)
+    return meta, mapped, values, lines
+
+
+def _parse_float_meta(meta: Mapping[str, tuple[str, int]], key: str, path: Path) -> float | None:
+    if key not in meta:
+        return None
+    text, lineno = meta[key]
+    try:
+        return float(text)
+    except ValueError:
+        raise ProfileError(
+            f"{path}, line {lineno}: metadata {key!r} = {text!r} is not a number (in "
+            f"{'s' if key.startswith('t_') else 'm'})"
+        ) from None
+
+
+def _build(
+    path: Path,
+    height: np.ndarray,
+    velocity: np.ndarray,
+    velocity_std: np.ndarray,
+    text_meta: dict[str, str],
+    window: tuple[float, float] | None,
+    dense_height_m: float | None,
+    extra: list[tuple[str, str]],
+    where: Any,
+    sort: bool,
+) -> VelocityProfile:
+    """Validate with file positions, then construct."""
+    if sort and height.size:
+        order = np.argsort(height, kind="stable")
+        height, velocity, velocity_std = height[order], velocity[order], velocity_std[order]
+        old_where = where
+        where = lambda i: old_where(int(order[i]))  # noqa: E731
+    _validate_arrays(height, velocity, velocity_std, where, str(path))
+    missing = [k for k in REQUIRED_METADATA if not text_meta.get(k)]
+    if missing:
+        raise ProfileError(
+            f"{path}: missing required metadata {', '.join(repr(k) for k in missing)} "
+            f"(required keys: {', '.join(REQUIRED_METADATA)}); give each as a "
+            f"'# key: value' line before the header (netCDF: a global attribute), or as a "
+            f"keyword argument, e.g. load_profile(path, method='digitised from Fig 9a', "
+            f"source='...')"
+        )
+    name = text_meta.get("name") or path.stem
+    try:
+        return VelocityProfile(
+            height=height,
+            velocity=velocity,
+            velocity_std=velocity_std,
+            name=name,
+            avalanche=text_meta.get("avalanche", ""),
+            source=text_meta.get("source", ""),
+            method=text_meta.get("method", ""),
+            licence=text_meta.get("licence", ""),
+            provenance=text_meta.get("provenance", ""),
+            window=window,
+            dense_height_m=dense_height_m,
+            extra=tuple(extra),
+        )
+    except ProfileError as err:
+        raise ProfileError(f"{path}: {err}") from None
+
+
+def _merge_overrides(
+    path: Path,
+    text_meta: dict[str, str],
+    window: tuple[float, float] | None,
+    dense_height_m: float | None,
+    overrides: Mapping[str, Any],
+):
+    for key in _TEXT_KEYS:
+        if overrides.get(key) is not None:
+            text_meta[key] = str(overrides[key])
+    if overrides.get("window") is not None:
+        try:
+            t0, t1 = overrides["window"]
+            window = (float(t0), float(t1))
+        except (TypeError, ValueError):
+            raise ProfileError(
+                f"{path}: window must be (t_start, t_end) in s, got {overrides['window']!r}"
+            ) from None
+    if overrides.get("dense_height_m") is not None:
+        dense_height_m = float(overrides["dense_height_m"])
+    return text_meta, window, dense_height_m
+
+
+def _load_csv(
+    path: Path,
+    *,
+    sort: bool,
+    columns: Sequence[str] | None,
+    default_std: float | None,
+    overrides: Mapping[str, Any],
+) -> VelocityProfile:
+    meta, mapped, values, lines = _read_csv_raw(path, columns)
+    if "schema" in meta and meta["schema"][0] != SCHEMA:
+        raise ProfileError(
+            f"{path}, line {meta['schema'][1]}: unknown schema {meta['schema'][0]!r}; this "
+            f"reader understands {SCHEMA!r}"
+        )
+    text_meta = {k: meta[k][0] for k in _TEXT_KEYS if k in meta}
+    t0 = _parse_float_meta(meta, "t_start_s", path)
+    t1 = _parse_float_meta(meta, "t_end_s", path)
+    if (t0 is None) != (t1 is None):
+        have = "t_start_s" if t0 is not None else "t_end_s"
+        raise ProfileError(
+            f"{path}, line {meta[have][1]}: the window needs both t_start_s and t_end_s "
+            f"(only {have} given)"
+        )
+    window = None if t0 is None else (t0, t1)
+    dense = _parse_float_meta(meta, "dense_height_m", path)
+    extra = [(k, v) for k, (v, _) in meta.items() if k not in _KNOWN_KEYS]
+    text_meta, window, dense = _merge_overrides(path, text_meta, window, dense, overrides)
+
+    height = values["height"]
+    velocity = values["velocity"]
+    if "velocity_std" in values:
+        if default_std is not None:
+            raise ProfileError(
+                f"{path}: the file has a velocity_std column and default_std={default_std!r} "
+                "was also given; give one or the other"
+            )
+        velocity_std = values["velocity_std"]
+    else:
+        if default_std is None:
+            raise ProfileError(
+                f"{path}: no velocity_std column (columns: {', '.join(mapped)}); add a "
+                "'velocity_std_m_s' column, or pass default_std=<m/s> (--default-std) to give "
+                "every point the same spread (it is recorded in the provenance as assumed)"
+            )
+        if not (math.isfinite(default_std) and default_std >= 0):
+            raise ProfileError(f"{path}: default_std = {default_std!r} m/s must be finite and >= 0")
+        velocity_std = np.full_like(velocity, float(default_std))
+        note = (
+            f"velocity_std set to {float(default_std)!r} m/s at every height (assumed, "
+            "default_std)."
+        )
+        text_meta["provenance"] = f"{text_meta.get('provenance', '')} {note}".strip()
+    return _build(
+        path,
+        height,
+        velocity,
+        velocity_std,
+        text_meta,
+        window,
+        dense,
+        extra,
+        lambda i: f"line {lines[i]}",
+        sort,
+    )
+
+
+def from_dataset(ds, *, path: str | Path = "<dataset>") -> VelocityProfile:
+    """A :class:`VelocityProfile` from an ``xarray.Dataset`` laid out as :meth:`to_dataset`
+    writes it (coordinate ``height``; variables ``velocity``, ``velocity_std``; metadata as
+    attributes). ``path`` only labels error messages."""
+    path = Path(path)
+    for var in ("velocity", "velocity_std"):
+        if var not in ds.variables:
+            raise ProfileError(
+                f"{path}: missing variable {var!r} (found {sorted(map(str, ds.variables))}); "
+                "a profile Dataset needs coordinate 'height' and variables 'velocity', "
+                "'velocity_std' along it"
+            )
+        if ds[var].dims != ("height",):
+            raise ProfileError(
+                f"{path}: variable {var!r} has dims {ds[var].dims}, expected ('height',)"
+            )
+    if "height" not in ds.coords:
+        raise ProfileError(f"{path}: missing coordinate 'height' (m above ground)")
+    attrs = dict(ds.attrs)
+    if "schema" in attrs and str(attrs["schema"]) != SCHEMA:
+        raise ProfileError(
+            f"{path}: unknown schema {attrs['schema']!r}; this reader understands {SCHEMA!r}"
+        )
+    text_meta = {k: str(attrs[k]) for k in _TEXT_KEYS if k in attrs}
+    floats: dict[str, float | None] = {}
+    for key in _FLOAT_KEYS:
+        if key not in attrs:
+            floats[key] = None
+            continue
+        try:
+            floats[key] = float(np.asarray(attrs[key]).reshape(()))
+        except (TypeError, ValueError):
+            raise ProfileError(
+                f"{path}: attribute {key!r} = {attrs[key]!r} is not a number"
+            ) from None
+    if (floats["t_start_s"] is None) != (floats["t_end_s"] is None):
+        raise ProfileError(f"{path}: the window needs both attributes t_start_s and t_end_s")
+    window = None if floats["t_start_s"] is None else (floats["t_start_s"], floats["t_end_s"])
+    extra = [
+        (k.lower(), str(v))
+        for k, v in attrs.items()
+        if k not in _KNOWN_KEYS and k not in _BOOKKEEPING_ATTRS
+    ]
+    height = np.asarray(ds["height"].values, dtype=np.float64)
+    return _build(
+        path,
+        height,
+        np.asarray(ds["velocity"].values, dtype=np.float64),
+        np.asarray(ds["velocity_std"].values, dtype=np.float64),
+        text_meta,
+        window,
+        floats["dense_height_m"],
+        extra,
+        lambda i: f"height index {i} (height = {float(height[i])!r} m)",
+        False,
+    )
+
+
+def _suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in _SUFFIXES:
+        raise ProfileError(
+            f"{path}: unknown extension {path.suffix!r}; allowed: {', '.join(_SUFFIXES)}"
+        )
+    return suffix
+
+
+def load_profile(
+    path: str | Path,
+    *,
+    name: str | None = None,
+    source: str | None = None,
+    method: str | None = None,
+    licence: str | None = None,
+    avalanche: str | None = None,
+    provenance: str | None = None,
+    window: tuple[float, float] | None = None,
+    dense_height_m: float | None = None,
+    default_std: float | None = None,
+    columns: Sequence[str] | None = None,
+    sort: bool = False,
+) -> VelocityProfile:
+    """Read a velocity profile from ``.csv`` or ``.nc``.
+
+    Args:
+      path: the file; the extension picks the format.
+      name, source, method, licence, avalanche, provenance: metadata (text); a keyword given here
+        overrides the file's value. ``source`` and ``method`` must end up non-empty.
+      window: (t_start, t_end) s of the averaging window, overriding the file's.
+      dense_height_m: m, top of the dense layer, overriding the file's.
+      default_std: m/s, spread given to every point of a CSV without a std column (recorded in
+        the provenance as assumed). An error if the file has a std column.
+      columns: CSV only: the names of the file's columns in order (e.g. ``("velocity",
+        "height")`` for a WebPlotDigitizer export, whose x axis is the velocity). A header line,
+        if the file has one, is then skipped.
+      sort: CSV only: sort the rows by height instead of rejecting unsorted heights.
+
+    Without ``name`` in the file or the arguments, the name is the file's stem.
+
+    Raises:
+      ProfileError: on any malformed input, naming the problem, the file and line, and what is
+        allowed.
+    """
+    path = Path(path)
+    suffix = _suffix(path)
+    overrides = {
+        "name": name,
+        "source": source,
+        "method": method,
+        "licence": licence,
+        "avalanche": avalanche,
+        "provenance": provenance,
+        "window": window,
+        "dense_height_m": dense_height_m,
+    }
+    if suffix == ".csv":
+        return _load_csv(
+            path, sort=sort, columns=columns, default_std=default_std, overrides=overrides
+        )
+    if columns is not None or default_std is not None or sort:
+        raise ProfileError(f"{path}: columns, default_std and sort apply to CSV files only")
+    import xarray as xr
+
+    try:
+        with xr.open_dataset(path) as ds:
+            ds = ds.load()
+    except (OSError, ValueError) as err:
+        raise ProfileError(f"{path}: cannot read as netCDF: {err}") from None
+    prof = from_dataset(ds, path=path)
+    text_meta = {k: getattr(prof, k) for k in _TEXT_KEYS if getattr(prof, k)}
+    text_meta, win, dense = _merge_overrides(
+        path, text_meta, prof.window, prof.dense_height_m, overrides
+    )
+    return replace(prof, window=win, dense_height_m=dense, **text_meta)
+
+
+def load_default(which: str) -> VelocityProfile:
+    """The default profile of avalanche #20173032: ``"front"`` or ``"tail"``.
+
+    These ship in ``data/`` and are RECONSTRUCTED FROM THE PAPER'S TEXT, NOT MEASURED (see their
+    ``method`` and ``provenance``); replace them with a digitised profile as ``data/README.md``
+    shows.
+    """
+    if which not in DEFAULT_PROFILES:
+        raise ProfileError(
+            f"unknown default profile {which!r}; allowed: {', '.join(DEFAULT_PROFILES)}"
+        )
+    return load_profile(DEFAULT_PROFILES[which])
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+# ---------------------------------------------------------------------------------------------
+
+
+def _fmt(x: float) -> str:
+    """Shortest text that reads back to the same float64."""
+    return repr(float(x))
+
+
+def _meta_lines(key: str, value: str) -> list[str]:
+    prefix = f"# {key}: "
+    if not value:
+        return [prefix.rstrip()]
+    chunks = textwrap.wrap(
+        value,
+        width=max(_WRAP_WIDTH - len(prefix), 20),
+        break_long_words=False,
+        break_on_hyphens=False,
+    )
+    return [prefix + chunks[0]] + [f"#   {c}" for c in chunks[1:]]
+
+
+def to_csv_text(profile: VelocityProfile) -> str:
+    """The profile in the CSV format (metadata comment lines, header, rows)."""
+    lines = [f"# schema: {SCHEMA}"]
+    for key, value in profile.metadata().items():
+        text = _fmt(value) if key in _FLOAT_KEYS else str(value)
+        lines.extend(_meta_lines(key, text))
+    lines.append(",".join(CSV_COLUMNS))
+    for h, u, s in zip(profile.height, profile.velocity, profile.velocity_std, strict=True):
+        lines.append(f"{_fmt(h)},{_fmt(u)},{_fmt(s)}")
+    return "\n".join(lines) + "\n"
+
+
+def save_profile(profile: VelocityProfile, path: str | Path) -> Path:
+    """Write ``profile`` to ``path`` (``.csv`` or ``.nc``, by extension); returns the path."""
+    path = Path(path)
+    suffix = _suffix(path)
+    if suffix == ".csv":
+        path.write_text(to_csv_text(profile), encoding="utf-8")
+    else:
+        profile.to_dataset().to_netcdf(path)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line: python -m inversion.profiles import|show
+# ---------------------------------------------------------------------------------------------
+
+
+def _summary(profile: VelocityProfile) -> str:
+    meta = "\n".join(f"  {k}: {v}" for k, v in profile.metadata().items())
+    rows = "\n".join(
+        f"  {h:8.3f} m  {u:8.3f} +- {s:.3f} m/s"
+        for h, u, s in zip(profile.height, profile.velocity, profile.velocity_std, strict=True)
+    )
+    return f"{meta}\n  K = {profile.size} heights\n{rows}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m inversion.profiles``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m inversion.profiles",
+        description="Import, convert and inspect velocity profiles (schema: data/README.md).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    imp = sub.add_parser(
+        "import",
+        help="read a (digitised) CSV or netCDF profile, attach metadata, write it in the schema",
+    )
+    imp.add_argument("input", type=Path)
+    imp.add_argument("--out", type=Path, required=True, help="output file (.csv or .nc)")
+    imp.add_argument("--name")
+    imp.add_argument("--source", help="citation (required unless in the input file)")
+    imp.add_argument("--method", help="how the numbers were obtained (required likewise)")
+    imp.add_argument("--licence")
+    imp.add_argument("--avalanche")
+    imp.add_argument(
+        "--provenance", help="free text (replaces the input's); a note of the import is appended"
+    )
+    imp.add_argument("--window", nargs=2, type=float, metavar=("T_START", "T_END"))
+    imp.add_argument("--dense-height", type=float, metavar="M")
+    imp.add_argument("--default-std", type=float, metavar="M_S")
+    imp.add_argument(
+        "--columns", help="comma-separated column names in file order, e.g. velocity,height"
+    )
+    imp.add_argument("--sort", action="store_true", help="sort rows by height")
+    show = sub.add_parser("show", help="print a profile's metadata and rows")
+    show.add_argument("input", type=Path)
+    args = parser.parse_args(argv)
+
+    try:
+        if args.command == "show":
+            print(_summary(load_profile(args.input)))
+            return 0
+        digest = hashlib.sha256(args.input.read_bytes()).hexdigest()[:16]
+        note = (
+            f"Imported with 'python -m inversion.profiles import' from {args.input.name} "
+            f"(sha256 {digest}...)."
+        )
+        prof = load_profile(
+            args.input,
+            name=args.name,
+            source=args.source,
+            method=args.method,
+            licence=args.licence,
+            avalanche=args.avalanche,
+            provenance=args.provenance,
+            window=tuple(args.window) if args.window else None,
+            dense_height_m=args.dense_height,
+            default_std=args.default_std,
+            columns=args.columns.split(",") if args.columns else None,
+            sort=args.sort,
+        )
+        prof = replace(prof, provenance=f"{prof.provenance} {note}".strip())
+        save_profile(prof, args.out)
+    except (ProfileError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out} ({prof.size} heights, method: {prof.method})")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
