@@ -72,15 +72,22 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     n = position.shape[0]
     i, j = pairs[0], pairs[1]
     valid = i < n
-    ic = jnp.where(valid, i, 0)
-    jc = jnp.where(valid, j, 0)
-
-    r_i, r_j = system.radius[ic], system.radius[jc]
-    m_i, m_j = system.mass[ic], system.mass[jc]
-    mob_i, mob_j = system.mobile[ic], system.mobile[jc]
+    # One gather per pair end of all per-disk data: far fewer kernels than one gather per
+    # field (on CPU each kernel launch costs a few microseconds).
+    packed = jnp.concatenate(
+        [position, velocity, omega[:, None], system.radius[:, None], system.mass[:, None],
+         system.mobile[:, None].astype(dtype)], axis=1)
+    packed = jnp.concatenate([packed, packed[:1]], axis=0)  # row n: harmless padding target
+    a, b = packed[i], packed[j]
+    pos_i, pos_j = a[:, 0:2], b[:, 0:2]
+    vel_i, vel_j = a[:, 2:4], b[:, 2:4]
+    om_i, om_j = a[:, 4], b[:, 4]
+    r_i, r_j = a[:, 5], b[:, 5]
+    m_i, m_j = a[:, 6], b[:, 6]
+    mob_i, mob_j = a[:, 7] > 0.5, b[:, 7] > 0.5
     ground = ~(mob_i & mob_j)
 
-    branch = displacement(position[ic], position[jc])
+    branch = displacement(pos_i, pos_j)
     dist = safe_norm(branch, 1e-9)
     nrm = branch / dist[:, None]
     tan = jnp.stack([-nrm[:, 1], nrm[:, 0]], axis=-1)
@@ -89,7 +96,7 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     arm_i = r_i - 0.5 * overlap
     arm_j = r_j - 0.5 * overlap
 
-    v_rel = (velocity[ic] - velocity[jc]) - (arm_i * omega[ic] + arm_j * omega[jc])[:, None] * tan
+    v_rel = (vel_i - vel_j) - (arm_i * om_i + arm_j * om_j)[:, None] * tan
     v_n = jnp.sum(v_rel * nrm, axis=-1)
     v_t = jnp.sum(v_rel * tan, axis=-1)
 
@@ -118,7 +125,7 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     # --- parallel bond ----------------------------------------------------------------------
     geom = bond_geometry(r_i, r_j, params.bond_youngs_modulus, params.stiffness_ratio)
     fb_n, fb_s, m_b = bond_increment(history.bond_normal, history.bond_shear, history.bond_moment,
-                                     geom, v_n, v_t, omega[ic], omega[jc], dt)
+                                     geom, v_n, v_t, om_i, om_j, dt)
     sigma, tau = bond_stresses(fb_n, fb_s, m_b, geom)
     sigma_b = params.bond_strength
     tau_b = params.shear_strength_ratio * params.bond_strength

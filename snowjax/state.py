@@ -61,7 +61,8 @@ class State(NamedTuple):
     (``neighbors.idx`` [2, C] are the pair slots); displacement [N,2] m since the last rebuild
     (unwrapped); band [N] int32 height band of each disk at the last rebuild; time [] s;
     step [] int; error [] int32 bit set of :class:`ErrorCode`; criterion [] m, the largest
-    neighbour-list displacement criterion seen since the last check.
+    neighbour-list displacement criterion seen since the last check; rebuilds [] int32, the
+    number of neighbour-list rebuilds so far.
     """
 
     position: Any
@@ -75,6 +76,7 @@ class State(NamedTuple):
     step: Any
     error: Any
     criterion: Any
+    rebuilds: Any = 0
 
     @property
     def pairs(self):

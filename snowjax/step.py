@@ -71,6 +71,7 @@ def simulator(system: System, config: Config, rule) -> Simulator:
             displacement=jnp.zeros_like(state.displacement),
             band=builder.bands(state.position),
             error=state.error | err.astype(jnp.int32),
+            rebuilds=state.rebuilds + 1,
         )
 
     def init_fn(position, velocity, omega=None, extra_capacity: int = 0, history=None,
@@ -95,6 +96,7 @@ def simulator(system: System, config: Config, rule) -> Simulator:
             step=jnp.zeros((), jnp.int32),
             error=err,
             criterion=jnp.zeros((), dtype),
+            rebuilds=jnp.zeros((), jnp.int32),
         )
 
     def step_fn(state: State, schedule) -> State:
@@ -109,9 +111,13 @@ def simulator(system: System, config: Config, rule) -> Simulator:
         res = pair_interactions(state.position, state.velocity, state.angular_velocity,
                                 state.history, pairs, system, params, config, rule,
                                 space.displacement)
-        i, j = pairs[0], pairs[1]
-        force = jnp.zeros((n + 1, 2), dtype).at[i].add(res.force).at[j].add(-res.force)[:n]
-        torque = jnp.zeros((n + 1,), dtype).at[i].add(res.torque_i).at[j].add(res.torque_j)[:n]
+        # one scatter-add of (F_x, F_y, torque) for both ends of every pair slot
+        idx = jnp.concatenate([pairs[0], pairs[1]])
+        ft = jnp.concatenate([
+            jnp.concatenate([res.force, res.torque_i[:, None]], axis=1),
+            jnp.concatenate([-res.force, res.torque_j[:, None]], axis=1)])
+        acc3 = jnp.zeros((n + 1, 3), dtype).at[idx].add(ft)[:n]
+        force, torque = acc3[:, :2], acc3[:, 2]
 
         g = jnp.stack([params.gravity * jnp.sin(params.slope),
                        -params.gravity * jnp.cos(params.slope)]).astype(dtype)

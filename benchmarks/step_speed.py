@@ -1,0 +1,118 @@
+"""Microseconds per step for scenario 1's and scenario 7's full-size systems (one simulation).
+
+    python benchmarks/step_speed.py [--dtype float32] [--repeats 5] [--steps 1000]
+
+Method: pack the paper's column (about 1300 disks + 40 ground disks), start the scenario's flow
+and run a warm-up (compilation plus ``--warmup`` s of flow, so that contacts, rebuilds and bonds
+are active), then time ``--repeats`` compiled chunks of ``--steps`` steps each and report the
+median. Scenario 7 starts with the column bonded (everything bonded), so the bond law is
+exercised on every contact. Rebuilds happen inside the timed chunks whenever the neighbour
+criterion asks for them; their count is reported. Peak memory is the process's maximum resident
+set size. The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int):
+    from snowjax.params import Config
+    from snowjax.rollout import Runner
+    from snowjax.rules import make_rule
+    from snowjax.run import RunSpec, make_params
+    from snowjax.scenarios import get_scenario
+    from snowjax.setup import bond_all_contacts, build_column, initial_velocity
+    from snowjax.step import simulator
+
+    sc = get_scenario(scenario)
+    cfg = Config(dtype=dtype)
+    start = sc.start._replace(bonded=True) if scenario == 7 else sc.start
+    spec = RunSpec(eta_a=sc.eta_a, eta_f=sc.eta_f, ground_friction=sc.ground_friction,
+                   start=start, config=cfg)
+    col = build_column(cfg, seed)
+    mass = float(jnp.sum(jnp.where(col.system.mobile, col.system.mass, 0.0)))
+    params, _ = make_params(spec, mass)
+    rule = make_rule("exact")
+    sim = simulator(col.system, cfg, rule)
+    vel = initial_velocity(col.position, np.asarray(col.system.mobile), start, cfg)
+    st = sim.init_fn(col.position, vel)
+    if start.bonded:
+        st = bond_all_contacts(st, col.system, cfg.length)
+    runner = Runner(sim, params.astype(jnp.dtype(dtype)), st, chunk_steps=steps)
+    t0 = time.perf_counter()
+    runner.run_chunk()
+    compile_s = time.perf_counter() - t0
+    while runner.time < warmup:
+        runner.run_chunk()
+    times, rebuilds = [], []
+    for _ in range(repeats):
+        r0 = int(runner.state.rebuilds)
+        t0 = time.perf_counter()
+        obs = runner.run_chunk()
+        jax.block_until_ready(runner.state.position)
+        times.append(time.perf_counter() - t0)
+        rebuilds.append(int(runner.state.rebuilds) - r0)
+    n = int(col.system.radius.shape[0])
+    us = statistics.median(times) / steps * 1e6
+    return {
+        "scenario": scenario,
+        "us_per_step": round(us, 2),
+        "us_per_step_runs": [round(t / steps * 1e6, 2) for t in times],
+        "particle_steps_per_s": round(n / (us * 1e-6)),
+        "particles": n,
+        "flowing": int(np.sum(np.asarray(col.system.mobile))),
+        "pair_capacity": int(runner.state.neighbors.idx.shape[1]),
+        "rebuilds_per_1000_steps": round(1000 * statistics.median(rebuilds) / steps, 1),
+        "bonds": obs.bonds,
+        "contacts": obs.contacts,
+        "compile_s": round(compile_s, 2),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--warmup", type=float, default=0.5, help="seconds of flow before timing")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", default="1,7")
+    a = ap.parse_args(argv)
+    if a.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    results = []
+    for s in (int(x) for x in a.scenarios.split(",")):
+        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed)
+        print(f"scenario {s}: {r['us_per_step']} us/step (median of {a.repeats} x {a.steps} "
+              f"steps), {r['rebuilds_per_1000_steps']} rebuilds/1000 steps, "
+              f"{r['bonds']:.0f} bonds", file=sys.stderr)
+        results.append(r)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    first = results[0]
+    line = {
+        "us_per_step": first["us_per_step"],
+        "particles": first["particles"],
+        "dtype": a.dtype,
+        "particle_steps_per_s": first["particle_steps_per_s"],
+        "peak_memory_mb": round(peak_mb, 1),
+        "lammps_1core_us_per_step": 174.0,
+        "lammps_2core_us_per_step": 106.0,
+        "speedup_vs_lammps_2core": round(106.0 / first["us_per_step"], 3),
+        "cpu_devices": len(jax.devices()),
+        "scenarios": results,
+    }
+    print(json.dumps(line))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""Results as xarray Datasets with CF-style attributes, written to netCDF atomically.
+
+Every file carries the full run specification (``snowjax_spec``, JSON) and the derived physical
+parameters, the package version and a ``history`` line, so a file alone is enough to rerun it:
+``snowjax run --from FILE.nc``. Files are written to ``FILE.part`` and renamed, so no
+half-written file is ever left under the final name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from . import __version__
+from .params import Config, Params
+from .setup import Start
+
+__all__ = ["result_to_dataset", "write_dataset", "read_dataset", "spec_from_dataset",
+           "spec_to_json", "spec_from_json"]
+
+# name -> (units, long_name)
+PROFILE_VARS = {
+    "velocity": ("m s-1", "mean downslope velocity u_x over x and time"),
+    "velocity_std": ("m s-1", "standard deviation of u_x over x and time"),
+    "velocity_y": ("m s-1", "mean slope-normal velocity u_y"),
+    "density": ("kg m-2", "coarse-grained mass density (per m of depth)"),
+    "volume_fraction": ("1", "coarse-grained solid area fraction"),
+    "pressure": ("Pa", "pressure P = trace(sigma)/2, compression positive"),
+    "pressure_std": ("Pa", "standard deviation of the pressure over x and time"),
+    "stress_xx": ("Pa", "total stress sigma_xx (contact + kinetic)"),
+    "stress_xy": ("Pa", "total stress sigma_xy (contact + kinetic)"),
+    "stress_yy": ("Pa", "total stress sigma_yy (contact + kinetic)"),
+    "contact_pressure": ("Pa", "contact part of the pressure"),
+    "kinetic_pressure": ("Pa", "kinetic part of the pressure"),
+    "bond_fraction": ("1", "fraction of interactions (contacts and bonds) that are bonded"),
+    "bond_density": ("m-2", "number of bonds per unit area"),
+}
+SERIES_VARS = {
+    "kinetic_energy": ("J m-1", "kinetic energy of the flowing disks per m of depth"),
+    "mean_velocity": ("m s-1", "mass-weighted mean downslope velocity"),
+    "max_velocity": ("m s-1", "largest downslope disk velocity"),
+    "bond_count": ("1", "number of bonds (sum of bond states)"),
+    "contact_count": ("1", "number of touching pairs"),
+}
+
+
+def _jsonable(obj):
+    if dataclasses.is_dataclass(obj):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(obj).items()}
+    if hasattr(obj, "_asdict"):
+        return {k: _jsonable(v) for k, v in obj._asdict().items()}
+    if isinstance(obj, (np.generic,)):
+        return obj.item()
+    if hasattr(obj, "shape") and getattr(obj, "shape", None) == ():
+        return float(obj)
+    return obj
+
+
+def spec_to_json(spec) -> str:
+    d = {k: getattr(spec, k) for k in spec.__dataclass_fields__}
+    d["start"] = spec.start._asdict()
+    d["config"] = dataclasses.asdict(spec.config)
+    d["params"] = {k: float(v) for k, v in spec.params._asdict().items()}
+    return json.dumps(_jsonable(d), sort_keys=True)
+
+
+def spec_from_json(text: str):
+    from .run import RunSpec
+
+    d = json.loads(text)
+    d["start"] = Start(**d["start"])
+    d["config"] = Config(**d["config"])
+    d["params"] = Params(**d["params"])
+    return RunSpec(**d)
+
+
+def result_to_dataset(result) -> xr.Dataset:
+    spec = result.spec
+    prof = result.profiles
+    data_vars = {}
+    coords = {"time": ("time", np.asarray(result.times, float),
+                       {"units": "s", "long_name": "simulated time", "standard_name": "time"})}
+    if prof is not None:
+        coords["height"] = ("height", np.asarray(prof.height, float), {
+            "units": "m", "long_name": "height above the ground-disk centres (y = 0), slope normal",
+            "positive": "up"})
+        for name, (units, long_name) in PROFILE_VARS.items():
+            if hasattr(prof, name):
+                data_vars[name] = ("height", np.asarray(getattr(prof, name), float),
+                                   {"units": units, "long_name": long_name})
+    series = {"kinetic_energy": result.kinetic_energy, "mean_velocity": result.mean_velocity,
+              "max_velocity": result.max_velocity, "bond_count": result.bonds,
+              "contact_count": result.contacts}
+    for name, values in series.items():
+        units, long_name = SERIES_VARS[name]
+        data_vars[name] = ("time", np.asarray(values, float),
+                           {"units": units, "long_name": long_name})
+    p = result.params
+    attrs = {
+        "title": f"snowjax run: {spec.name}",
+        "Conventions": "CF-1.10",
+        "institution": "snowjax",
+        "source": f"snowjax {__version__} (2D DEM, PFC linear + parallel-bond model)",
+        "references": "Ligneau, Sovilla & Gaume, numerical investigation of the effect of "
+                      "cohesion and ground friction on snow avalanche flow regimes",
+        "history": f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}: "
+                   f"{' '.join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))}"
+                   f" (snowjax {__version__})",
+        "snowjax_version": __version__,
+        "snowjax_spec": spec_to_json(spec),
+        "status": result.status,
+        "eta_a": float(spec.eta_a),
+        "eta_f": float(spec.eta_f),
+        "mu_g": float(spec.ground_friction),
+        "sigma_ref_Pa": float(result.sigma_ref),
+        "sigma_ref_definition": "lithostatic depth average M g cos(theta) / (2 L) of the set-up",
+        "bond_force_F_a_N": float(p.bond_force),
+        "bond_strength_sigma_b_Pa": float(p.bond_strength),
+        "rule": spec.rule,
+        "seed": int(spec.seed),
+        "steady_time_s": float(result.steady_time),
+        "steady_relative_drift": float(result.steady_drift),
+        "wall_time_s": float(result.wall_time),
+        "steps": int(result.steps),
+        "n_flowing_disks": int(result.n_mobile),
+        "packing_volume_fraction": float(result.packing_volume_fraction),
+        "frames": int(result.frames),
+        "neighbor_reallocations": int(result.reallocations),
+    }
+    if prof is not None and hasattr(prof, "flow_height"):
+        attrs["flow_height_m"] = float(prof.flow_height)
+    for k, v in p._asdict().items():
+        attrs[f"param_{k}"] = float(v)
+    for k, v in dataclasses.asdict(spec.config).items():
+        attrs[f"config_{k}"] = "None" if v is None else v
+    for k, v in spec.start._asdict().items():
+        attrs[f"start_{k}"] = int(v) if isinstance(v, bool) else float(v)
+    return xr.Dataset(data_vars, coords=coords, attrs=attrs)
+
+
+def write_dataset(ds: xr.Dataset, path) -> Path:
+    """Write atomically: ``path.part`` first, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    try:
+        ds.to_netcdf(tmp, engine="netcdf4")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_dataset(path) -> xr.Dataset:
+    with xr.open_dataset(path, engine="netcdf4") as ds:
+        return ds.load()
+
+
+def spec_from_dataset(ds: xr.Dataset):
+    return spec_from_json(ds.attrs["snowjax_spec"])

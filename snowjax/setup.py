@@ -1,0 +1,85 @@
+"""Set-up of a flow: ground row, packed column, start options (paper "Model setup").
+
+Start options (``Start``):
+  * ``v_ini``: uniform initial velocity along x [m s-1] on the first step;
+  * ``sheared``: V(y) = v_shear * y / H with y the height above the ground-disk centres and H
+    the packing height (paper scenario 6: V = 10 y / H);
+  * ``bonded``: every touching flowing pair is bonded before the first step (scenarios 5, 6).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .packing import pack_column
+from .params import Config, ParameterError
+from .space import strip
+from .state import State, System
+from .system import make_system
+
+__all__ = ["Start", "Column", "build_column", "initial_velocity", "bond_all_contacts"]
+
+
+class Start(NamedTuple):
+    v_ini: float = 0.0
+    sheared: bool = False
+    v_shear: float = 10.0
+    bonded: bool = False
+
+
+class Column(NamedTuple):
+    system: System
+    position: np.ndarray  # [N, 2] m, flowing disks first then ground
+    n_mobile: int
+    packing_volume_fraction: float
+    packing_max_overlap: float
+    seed: int
+
+
+def build_column(config: Config, seed: int = 0) -> Column:
+    """Pack the flowing disks (growth and relaxation) above a row of fixed ground disks."""
+    packed = pack_column(
+        config.n_particles, config.length, config.height, config.r_min, config.r_max,
+        config.volume_fraction, config.ground_radius, seed, dtype=jnp.dtype(config.dtype),
+    )
+    pos = np.concatenate([np.asarray(packed.positions), np.asarray(packed.ground_positions)])
+    radii = np.concatenate([np.asarray(packed.radii), np.asarray(packed.ground_radii)])
+    n_mobile = int(np.asarray(packed.radii).shape[0])
+    mobile = np.arange(radii.shape[0]) < n_mobile
+    system = make_system(radii, mobile, config)
+    return Column(system, pos, n_mobile, float(packed.achieved_volume_fraction),
+                  float(packed.max_overlap), seed)
+
+
+def initial_velocity(position, mobile, start: Start, config: Config):
+    """[N, 2] initial velocities for the start option (zero on ground disks)."""
+    for name in ("v_ini", "v_shear"):
+        v = getattr(start, name)
+        if not np.isfinite(v):
+            raise ParameterError(f"Start.{name} must be finite, got {v}")
+    position = np.asarray(position)
+    vx = np.full(position.shape[0], float(start.v_ini))
+    if start.sheared:
+        vx = vx + start.v_shear * np.clip(position[:, 1], 0.0, None) / config.height
+    vel = np.zeros_like(position)
+    vel[:, 0] = np.where(np.asarray(mobile), vx, 0.0)
+    return vel
+
+
+def bond_all_contacts(state: State, system: System, length: float) -> State:
+    """Bond every touching pair of flowing disks (initially bonded state)."""
+
+    pairs = state.neighbors.idx
+    n = state.position.shape[0]
+    i, j = pairs[0], pairs[1]
+    valid = i < n
+    ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+    branch = strip(length).displacement(state.position[ic], state.position[jc])
+    dist = jnp.sqrt(jnp.sum(branch**2, axis=-1))
+    touching = valid & (dist < system.radius[ic] + system.radius[jc])
+    both_mobile = system.mobile[ic] & system.mobile[jc]
+    bond = jnp.where(touching & both_mobile, 1.0, 0.0).astype(state.history.bond.dtype)
+    return state._replace(history=state.history._replace(bond=bond))
