@@ -95,7 +95,7 @@ class ErrorCode:
 
     NAMES = {
         NAN: "non-finite position or velocity (NaN/inf)",
-        OVERLAP: "runaway overlap (> 50 % of r_min): time step too large or forces exploding",
+        OVERLAP: "runaway overlap (> Config.max_overlap_ratio * r_min): time step too large or forces exploding",
         NEIGHBOR_OVERFLOW: "neighbour-list or cell-list capacity overflow",
         STALE_NEIGHBORS: "displacement exceeded the neighbour skin between rebuilds",
         BOND_LOST: "a bonded pair left the neighbour cutoff (bond would be dropped)",

@@ -25,7 +25,7 @@ from .params import Config
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
 
-__all__ = ["Simulator", "simulator", "kinetic_energy"]
+__all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild"]
 
 
 class Simulator(NamedTuple):
@@ -44,13 +44,27 @@ def kinetic_energy(state: State, system: System):
     return jnp.sum(jnp.where(system.mobile, ke, 0.0))
 
 
-def simulator(system: System, config: Config, rule) -> Simulator:
+def needs_rebuild(state: State, sim: Simulator):
+    """[] bool: the neighbour criterion asks for a rebuild before the next step (as ``step_fn``)."""
+    cfg = sim.config
+    crit = displacement_criterion(state.displacement, state.band, sim.system.mobile,
+                                  sim.builder.n_bands)
+    return crit >= (1.0 - cfg.rebuild_safety) * cfg.skin
+
+
+def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -> Simulator:
     """Build the pure functions of a simulation.
 
     ``init_fn(position, velocity, omega=None, bonded=False, extra_capacity=0) -> State`` runs on
     the host (it allocates the neighbour list). ``step_fn(state, params) -> State`` is pure and
     jit-able; ``params`` is a :class:`snowjax.params.Params` or a schedule (anything with
     ``.at(time) -> Params``). ``rebuild_fn(state) -> State`` forces a neighbour rebuild.
+
+    ``auto_rebuild=False`` leaves the rebuild to the caller: ``step_fn`` still records the
+    criterion and flags a stale list, but never rebuilds. Batched drivers need this: under
+    ``vmap`` the per-member ``lax.cond`` becomes a select that rebuilds every member every step,
+    so :mod:`snowjax.sweep` decides once per step for the whole batch, outside ``vmap``, with
+    :func:`needs_rebuild`.
     """
     n = int(system.radius.shape[0])
     n_mobile = int(jnp.sum(system.mobile))
@@ -105,7 +119,8 @@ def simulator(system: System, config: Config, rule) -> Simulator:
         stale = jnp.where(crit >= config.skin, ErrorCode.STALE_NEIGHBORS, 0).astype(jnp.int32)
         state = state._replace(error=state.error | stale,
                                criterion=jnp.maximum(state.criterion, crit))
-        state = jax.lax.cond(crit >= trigger, rebuild, lambda s: s, state)
+        if auto_rebuild:
+            state = jax.lax.cond(crit >= trigger, rebuild, lambda s: s, state)
 
         pairs = state.neighbors.idx
         res = pair_interactions(state.position, state.velocity, state.angular_velocity,
@@ -129,7 +144,7 @@ def simulator(system: System, config: Config, rule) -> Simulator:
         position = space.shift(state.position, dx)
 
         bad = ~(jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)))
-        runaway = jnp.max(res.overlap) > 0.5 * config.r_min
+        runaway = jnp.max(res.overlap) > config.max_overlap_ratio * config.r_min
         err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
         return state._replace(
             position=position,

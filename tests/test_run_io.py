@@ -1,0 +1,128 @@
+"""End to end: a quick run through the CLI, the netCDF file, rerun from the file, interrupts."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from snowjax import rollout
+from snowjax.cli import app, quick_spec
+from snowjax.io import read_dataset, result_to_dataset, spec_from_dataset, write_dataset
+from snowjax.rollout import steady_state
+from snowjax.run import RunSpec, run
+
+cli = CliRunner()
+TINY = dict(t_min=0.3, t_max=0.6, record_duration=0.3, steady_window=0.3)
+
+
+@pytest.fixture(scope="module")
+def quick_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "s1.nc"
+    res = cli.invoke(app, ["run", "--scenario", "1", "--quick", "--t-max", "0.6",
+                           "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_dataset_contract(quick_file):
+    ds = read_dataset(quick_file)
+    for name in ("velocity", "velocity_std", "pressure", "volume_fraction", "bond_fraction"):
+        assert ds[name].dims == ("height",)
+        assert "units" in ds[name].attrs and "long_name" in ds[name].attrs
+    assert ds["kinetic_energy"].dims == ("time",)
+    assert ds["height"].attrs["units"] == "m"
+    assert "ground" in ds["height"].attrs["long_name"]
+    assert ds.attrs["eta_a"] == 0.1 and ds.attrs["eta_f"] == 10.0 and ds.attrs["mu_g"] == 0.5
+    assert "snowjax" in ds.attrs["history"] and ds.attrs["snowjax_version"]
+    assert ds.attrs["sigma_ref_Pa"] > 0
+    # F_a and sigma_b follow from eta through <sigma> (paper Eqs 3-4)
+    r_mean = 0.5 * (ds.attrs["config_r_min"] + ds.attrs["config_r_max"])
+    assert ds.attrs["bond_force_F_a_N"] == pytest.approx(
+        ds.attrs["sigma_ref_Pa"] * 2 * r_mean / 0.1)
+    assert ds.attrs["bond_strength_sigma_b_Pa"] == pytest.approx(ds.attrs["sigma_ref_Pa"] / 10)
+    # a flowing column: positive velocities, pressure rising towards the base
+    v = ds["velocity"].values
+    assert np.nanmax(v) > 0.5
+    p = ds["pressure"].values
+    assert np.nanmax(p[:3]) > np.nanmax(p[-3:])
+
+
+def test_netcdf_round_trip(quick_file, tmp_path):
+    ds = read_dataset(quick_file)
+    again = tmp_path / "again.nc"
+    write_dataset(ds, again)
+    xr.testing.assert_identical(read_dataset(again), ds)
+    assert not (tmp_path / "again.nc.part").exists()
+
+
+def test_file_alone_is_enough_to_rerun(quick_file, tmp_path):
+    ds = read_dataset(quick_file)
+    spec = spec_from_dataset(ds)
+    assert spec.eta_a == 0.1 and spec.config.length == 0.96 and spec.start.v_ini == 1.0
+    out = tmp_path / "rerun.nc"
+    res = cli.invoke(app, ["run", "--from", str(quick_file), "--out", str(out),
+                           "--no-progress"])
+    assert res.exit_code == 0, res.output
+    ds2 = read_dataset(out)
+    # same seed, same spec, same dtype on the same machine: the same numbers
+    np.testing.assert_allclose(ds2["velocity"].values, ds["velocity"].values, equal_nan=True)
+
+
+def test_plot_writes_png(quick_file, tmp_path):
+    out = tmp_path / "s1.png"
+    res = cli.invoke(app, ["plot", str(quick_file), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--eta-a", "-1"], "eta_a must be in (0, inf)"),
+        (["--mu-g", "1.5"], "mu_g must be in [0, 1]"),
+        (["--scenario", "9"], "1 to 7"),
+        (["--dt", "0.01"], "stability limit"),
+        (["--rule", "fuzzy"], "unknown bond rule"),
+    ],
+)
+def test_cli_bad_input(args, needle, tmp_path):
+    res = cli.invoke(app, ["run", "--quick", "--out", str(tmp_path / "x.nc"), "--no-progress",
+                           *args])
+    assert res.exit_code == 2
+    assert needle in res.output
+    assert not (tmp_path / "x.nc").exists()
+
+
+def test_interrupt_keeps_what_was_done(monkeypatch, tmp_path):
+    calls = {"n": 0}
+    original = rollout.Runner.run_chunk
+
+    def flaky(self, n_steps=None):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise KeyboardInterrupt
+        return original(self, n_steps)
+
+    monkeypatch.setattr(rollout.Runner, "run_chunk", flaky)
+    spec = dataclasses.replace(quick_spec(RunSpec()), **TINY)
+    result = run(spec, progress=False)
+    assert result.status == "interrupted"
+    assert result.kinetic_energy.size == 3
+    path = write_dataset(result_to_dataset(result), tmp_path / "int.nc")
+    ds = read_dataset(path)
+    assert ds.attrs["status"] == "interrupted" and ds["kinetic_energy"].size == 3
+
+
+def test_steady_state_detects_plateau_not_transient():
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 200, 0.1)
+    tau = 30.0
+    ke = 1e5 * (1 - 0.9 * np.exp(-t / tau)) * (1 + 0.03 * rng.standard_normal(t.size))
+    early = steady_state(t[t < 20], ke[t < 20])
+    late = steady_state(t[t < 160], ke[t < 160])
+    assert not early.steady and early.relative_drift > 0.1
+    assert late.steady and late.relative_drift < 0.03
+    stopped = steady_state(t[:200], np.full(200, 1e-6))
+    assert stopped.steady
