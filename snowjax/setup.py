@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -41,10 +42,12 @@ class Column(NamedTuple):
 
 def build_column(config: Config, seed: int = 0) -> Column:
     """Pack the flowing disks (growth and relaxation) above a row of fixed ground disks."""
-    packed = pack_column(
-        config.n_particles, config.length, config.height, config.r_min, config.r_max,
-        config.volume_fraction, config.ground_radius, seed, dtype=jnp.dtype(config.dtype),
-    )
+    # jax-md (used by the packer) relies on implicit rank promotion internally
+    with jax.numpy_rank_promotion("allow"):
+        packed = pack_column(
+            config.n_particles, config.length, config.height, config.r_min, config.r_max,
+            config.volume_fraction, config.ground_radius, seed, dtype=jnp.dtype(config.dtype),
+        )
     pos = np.concatenate([np.asarray(packed.positions), np.asarray(packed.ground_positions)])
     radii = np.concatenate([np.asarray(packed.radii), np.asarray(packed.ground_radii)])
     n_mobile = int(np.asarray(packed.radii).shape[0])
