@@ -56,6 +56,7 @@ class PairResult(NamedTuple):
     overlap: object  # [C] m
     sigma: object  # [C] bond tensile stress [Pa]
     tau: object  # [C] bond shear stress [Pa]
+    overlap_ratio: object  # [C] overlap / min(r_i, r_j)
 
 
 def pair_interactions(position, velocity, omega, history: ContactHistory, pairs, system: System,
@@ -155,4 +156,5 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     torque_j = jnp.where(valid, -arm_j * f_shear - m_b_now, 0.0)
     active = touching | (bond > 0)
     return PairResult(new_history, force, torque_i, torque_j, branch, touching, active, fn, fs,
-                      sliding, jnp.where(valid, overlap, 0.0), sigma, tau)
+                      sliding, jnp.where(valid, overlap, 0.0), sigma, tau,
+                      jnp.where(valid, overlap / jnp.minimum(r_i, r_j), 0.0))

@@ -139,9 +139,12 @@ class Config:
       dtype: "float32" or "float64".
       rebuild_safety: the neighbour list is rebuilt once the displacement criterion reaches
         (1 - rebuild_safety) * skin; reaching the full skin is flagged as an error.
-      max_overlap_ratio: an overlap above this fraction of r_min is a runaway (a failed run).
-        With the paper's soft disks (E = 1 MPa) a bonded slab dragged over the ground roughness
-        legitimately reaches overlaps of 30-50 % of r_min, so the default is 0.9.
+      max_overlap_ratio: an overlap above this fraction of the smaller radius of the pair (the
+        smaller disk's centre reaching the other's surface, where the contact geometry stops
+        meaning anything), or a flowing disk below the ground-disk centres, is a runaway (a
+        failed run). With the paper's soft disks (E = 1 MPa) impacts at 20 m/s relative speed
+        and a bonded plug dragged over the ground roughness legitimately reach overlaps of
+        30-90 % of r_min, so the default is 1.0.
     """
 
     length: float = 3.2
@@ -159,7 +162,7 @@ class Config:
     ground_damping_mass: str = "harmonic"
     dtype: str = "float32"
     rebuild_safety: float = 0.25
-    max_overlap_ratio: float = 0.9
+    max_overlap_ratio: float = 1.0
 
     def __post_init__(self):
         def positive(name):

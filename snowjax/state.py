@@ -95,7 +95,8 @@ class ErrorCode:
 
     NAMES = {
         NAN: "non-finite position or velocity (NaN/inf)",
-        OVERLAP: "runaway overlap (> Config.max_overlap_ratio * r_min): time step too large or forces exploding",
+        OVERLAP: ("runaway overlap (> Config.max_overlap_ratio x the smaller radius) or a disk "
+                  "through the ground row: time step too large or forces exploding"),
         NEIGHBOR_OVERFLOW: "neighbour-list or cell-list capacity overflow",
         STALE_NEIGHBORS: "displacement exceeded the neighbour skin between rebuilds",
         BOND_LOST: "a bonded pair left the neighbour cutoff (bond would be dropped)",

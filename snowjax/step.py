@@ -144,7 +144,9 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         position = space.shift(state.position, dx)
 
         bad = ~(jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)))
-        runaway = jnp.max(res.overlap) > config.max_overlap_ratio * config.r_min
+        runaway = jnp.max(res.overlap_ratio) > config.max_overlap_ratio
+        # a flowing disk below the ground-disk centres has gone through the ground row
+        runaway = runaway | jnp.any(mobile & (position[:, 1] < 0.0))
         err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
         return state._replace(
             position=position,

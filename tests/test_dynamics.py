@@ -160,3 +160,17 @@ def test_nan_is_caught_with_step_and_time():
     assert e.value.step == 1
     assert e.value.code & ErrorCode.NAN
     assert "t = " in str(e.value)
+
+
+def test_runaway_overlap_is_caught():
+    """Two disks slammed together at 200 m/s: the overlap passes the smaller radius."""
+    cfg = config64(length=3.2, dt=2e-5)
+    system, sim = make_sim([0.04, 0.04], [True, True], cfg)
+    st = sim.init_fn(np.array([[1.0, 1.0], [1.081, 1.0]]), np.array([[200.0, 0.0], [-200.0, 0.0]]))
+    runner = Runner(sim, free_params(), st, chunk_steps=200)
+    with pytest.raises(SimulationError) as e:
+        runner.run_chunk()
+    assert e.value.code & ErrorCode.OVERLAP
+    # the same collision at 2 m/s is fine
+    st = sim.init_fn(np.array([[1.0, 1.0], [1.081, 1.0]]), np.array([[2.0, 0.0], [-2.0, 0.0]]))
+    Runner(sim, free_params(), st, chunk_steps=200).run_chunk()
