@@ -161,22 +161,30 @@ def steady_state(times, energy, window: float = 10.0, horizon: float = 10.0,
                  tolerance: float = 0.03, floor: float = 1e-3, min_time: float = 0.0) -> SteadyState:
     """Kinetic-energy plateau test (the paper: "the kinetic energy reaches a steady value").
 
-    Over the last ``window`` seconds, fit KE(t) by least squares to a straight line; the series
-    is steady when the fitted drift over ``horizon`` seconds (the recording length) is below
-    ``tolerance`` times the window mean, or when the mean is below ``floor`` J/m (a stopped
-    flow). Noise of a few per cent averages out in the fit; a slow exponential approach with time
-    constant tau is accepted once (horizon / tau) * (KE - KE_inf) / KE < tolerance.
+    Two conditions over the last two windows of ``window`` seconds each:
+
+    1. a least-squares line through KE(t) over the last window drifts by less than
+       ``tolerance`` times the window mean over ``horizon`` seconds (the recording length);
+    2. the means of the last two windows differ by less than ``tolerance`` of their mean.
+
+    (1) accepts a slow exponential approach with time constant tau once
+    (horizon / tau) (KE - KE_inf) / KE < tolerance; (2) rejects a flow that paused on a
+    shoulder before decaying further (seen with the bonded plug of scenario 7). A series whose
+    last-window mean is below ``floor`` J/m (a stopped flow) is steady. Noise of a few per cent
+    averages out in the fit and the means.
     """
     t = np.asarray(times, dtype=float)
     e = np.asarray(energy, dtype=float)
-    if t.size < 3 or t[-1] - t[0] < window or t[-1] < min_time:
+    if t.size < 3 or t[-1] - t[0] < 2 * window or t[-1] < min_time:
         return SteadyState(False, float("nan"), float("nan"), window)
     sel = t >= t[-1] - window
+    prev = (t >= t[-1] - 2 * window) & ~sel
     tt, ee = t[sel], e[sel]
     mean = float(np.mean(ee))
     if mean < floor:
         return SteadyState(True, float(t[-1]), 0.0, window)
     slope = float(np.polyfit(tt - tt.mean(), ee, 1)[0])
-    drift = abs(slope) * horizon / mean
-    return SteadyState(drift < tolerance, float(t[-1]) if drift < tolerance else float("nan"),
-                       drift, window)
+    drift = max(abs(slope) * horizon / mean,
+                abs(mean - float(np.mean(e[prev]))) / mean if prev.any() else np.inf)
+    ok = drift < tolerance
+    return SteadyState(ok, float(t[-1]) if ok else float("nan"), drift, window)

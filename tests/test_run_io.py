@@ -120,9 +120,12 @@ def test_steady_state_detects_plateau_not_transient():
     t = np.arange(0, 200, 0.1)
     tau = 30.0
     ke = 1e5 * (1 - 0.9 * np.exp(-t / tau)) * (1 + 0.03 * rng.standard_normal(t.size))
-    early = steady_state(t[t < 20], ke[t < 20])
-    late = steady_state(t[t < 160], ke[t < 160])
+    early = steady_state(t[t < 40], ke[t < 40])
+    late = steady_state(t[t < 180], ke[t < 180])
     assert not early.steady and early.relative_drift > 0.1
     assert late.steady and late.relative_drift < 0.03
-    stopped = steady_state(t[:200], np.full(200, 1e-6))
+    stopped = steady_state(t[:300], np.full(300, 1e-6))
     assert stopped.steady
+    # a shoulder (flat for 10 s) followed by a decay is not a plateau once both windows are seen
+    shoulder = np.where(t < 15, 1.0, np.exp(-(t - 15) / 10)) * 1e5
+    assert not steady_state(t[t < 25], shoulder[t < 25]).steady
