@@ -136,3 +136,101 @@ def plot(
 
 def main():  # pragma: no cover
     sys.exit(app())
+
+
+@app.command()
+def reproduce(
+    out: Path = typer.Option(..., "--out", help="output directory (created; resumable)"),
+    quick: bool = typer.Option(False, "--quick", help="small column, short runs (CI-sized)"),
+    only: str = typer.Option(None, "--only", help="comma-separated job keys or studies "
+                             "(scenario, fig7a, fig7b, fig10), e.g. 'scenario_1,fig10'"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+):
+    """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
+    from .reproduce import reproduce as run_all
+
+    keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
+    try:
+        summary = run_all(out, quick=quick, only=keys, progress=progress, log=typer.echo)
+    except ValueError as e:
+        _fail(str(e))
+    if summary.interrupted:
+        raise typer.Exit(130)
+
+
+def _floats(text: str, name: str) -> tuple:
+    try:
+        vals = tuple(float(v) for v in text.replace(" ", "").split(",") if v)
+    except ValueError:
+        _fail(f"--{name} must be a comma-separated list of numbers, got {text!r}")
+    if not vals:
+        _fail(f"--{name} needs at least one value")
+    return vals
+
+
+@app.command()
+def sweep(
+    out: Path = typer.Option(..., "--out", help="output netCDF file (resumed if it exists)"),
+    eta_a: str = typer.Option(..., "--eta-a", help="aggregation numbers, e.g. 0.1,1,10"),
+    eta_f: str = typer.Option(..., "--eta-f", help="fragmentation numbers, e.g. 0.1,1,10"),
+    mu_g: str = typer.Option("0.5", "--mu-g", help="ground frictions, e.g. 0.3,0.5"),
+    rule: str = typer.Option("smooth", "--rule", help="bond rule: exact | smooth"),
+    width: float = typer.Option(0.05, "--width", help="smooth-rule relative width"),
+    v_ini: float = typer.Option(1.0, "--v-ini", help="uniform initial velocity [m/s]"),
+    seed: int = typer.Option(0, "--seed", help="packing seed (one packing for all members)"),
+    batch_size: int = typer.Option(8, "--batch-size", help="members per compiled batch"),
+    dtype: str = typer.Option("float32", "--dtype", help="float32 | float64"),
+    t_max: float = typer.Option(None, "--t-max", help="longest transient [s]"),
+    record_interval: float = typer.Option(None, "--record-interval", help="snapshot step [s]"),
+    record_duration: float = typer.Option(None, "--record-duration", help="recording [s]"),
+    quick: bool = typer.Option(False, "--quick", help="small system, short runs (CI-sized)"),
+    devices: int = typer.Option(0, "--cpu-devices", help="split the batch over this many host "
+                                "CPU devices (0: as configured by XLA_FLAGS)"),
+    max_batches: int = typer.Option(None, "--max-batches", hidden=True,
+                                    help="stop after this many batches (tests)"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+):
+    """Sweep eta_a x eta_f x mu_g on one packing, batched; writes one Dataset with dimensions
+    (eta_a, eta_f, mu_g, height) and a per-member status, rewritten after every batch."""
+    import os
+
+    if devices > 0:  # must precede the first use of the JAX backend
+        flag = f"--xla_force_host_platform_device_count={devices}"
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    from .params import ParameterError
+    from .run import RunSpec
+    from .setup import Start
+    from .sweep import SweepSpec, run_sweep
+
+    try:
+        spec = RunSpec(start=Start(v_ini=v_ini), seed=seed, rule=rule, width=width,
+                       name="sweep")
+        spec = dataclasses.replace(spec, config=spec.config.replace(dtype=dtype))
+        if quick:
+            spec = quick_spec(spec)
+        changes = {}
+        if t_max is not None:
+            changes.update(t_max=t_max, t_min=min(spec.t_min, t_max))
+        if record_interval is not None:
+            changes.update(record_interval=record_interval)
+        if record_duration is not None:
+            changes.update(record_duration=record_duration)
+        spec = dataclasses.replace(spec, **changes)
+        if spec.steady_window < 2 * spec.record_interval:
+            spec = dataclasses.replace(spec, steady_window=2 * spec.record_interval)
+        from .rules import make_rule
+
+        make_rule(rule, width)
+        sw = SweepSpec(_floats(eta_a, "eta-a"), _floats(eta_f, "eta-f"), _floats(mu_g, "mu-g"),
+                       base=spec, batch_size=batch_size)
+        if dtype == "float64":
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+        ds = run_sweep(sw, out=out, progress=progress, max_batches=max_batches)
+    except (ParameterError, ValueError) as e:
+        _fail(str(e))
+    status = ds["status"].values.ravel()
+    done = sum(1 for s in status if s != "pending")
+    typer.echo(f"sweep: {done}/{status.size} members done "
+               f"({sum(1 for s in status if s.startswith('failed'))} failed); wrote {out}")

@@ -139,7 +139,9 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     # Forces applied now: the surviving fraction of the beam. The stored beam load is rescaled
     # so that a newly formed fraction starts from zero load.
     fb_n_now, fb_s_now, m_b_now = kept * fb_n, kept * fb_s, kept * m_b
-    scale = jnp.where(bond > 0, kept / jnp.where(bond > 0, bond, 1.0), 0.0)
+    # 1e-30, not 0: smooth-rule states of ~1e-200 would make d(kept/bond) = inf * 0 = NaN
+    live = bond > 1e-30
+    scale = jnp.where(live, kept / jnp.where(live, bond, 1.0), 0.0)
     new_history = ContactHistory(
         shear=fs_spring,
         bond=bond.astype(dtype),

@@ -180,6 +180,8 @@ def steady_state(times, energy, window: float = 10.0, horizon: float = 10.0,
     sel = t >= t[-1] - window
     prev = (t >= t[-1] - 2 * window) & ~sel
     tt, ee = t[sel], e[sel]
+    if tt.size < 3:  # a window of fewer than 3 samples (window <= 2 sampling intervals)
+        return SteadyState(False, float("nan"), float("nan"), window)
     mean = float(np.mean(ee))
     if mean < floor:
         return SteadyState(True, float(t[-1]), 0.0, window)

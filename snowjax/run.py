@@ -5,13 +5,30 @@ steady (:func:`snowjax.rollout.steady_state`, checked every ``record_interval``)
 snapshot every 0.1 s for 10 s and coarse-grain them into profiles. Progress is shown with tqdm
 (simulated time, steps per second, kinetic energy). Ctrl-C stops the run between chunks and
 returns what was done so far with ``status = "interrupted"``.
+
+Options for studies built on single runs (all keyword-only, all off by default):
+
+* ``schedule``: parameters that change in time (anything with ``.at(t)`` and ``.astype``, e.g.
+  :class:`snowjax.params.LinearRamp`) instead of the constant parameters derived from the spec;
+  ``RunResult.params`` still holds the spec's parameters.
+* ``warm_start``: continue from a :class:`WarmStart` (``RunResult.final_state`` of an earlier run
+  on the same column) instead of the spec's start options; simulated time continues from the
+  warm state's time, and ``t_min`` / ``t_max`` count from there.
+* ``on_chunk``: a callback ``f(ChunkEvent)`` after every chunk of ``record_interval`` (time
+  series, snapshots or profiles through time).
+
+The packed column, the simulator and its compiled chunks are cached per (config, seed, rule),
+so a series of runs on the same set-up packs and compiles once (the packing is seeded, so the
+results are the same as without the cache).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time as _time
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -19,15 +36,17 @@ import numpy as np
 
 from . import coarse_grain as cg
 from .forces import pair_interactions
+from .neighbors import remap_history
 from .params import Config, Params, cohesion_from_eta, reference_stress, validate_params
 from .rollout import Runner, steady_state
 from .rules import make_rule
 from .setup import Start, bond_all_contacts, build_column, initial_velocity
 from .space import strip
 from .stability import check_time_step
+from .state import ContactHistory
 from .step import simulator
 
-__all__ = ["RunSpec", "RunResult", "run", "make_params", "snapshot"]
+__all__ = ["RunSpec", "RunResult", "run", "make_params", "snapshot", "WarmStart", "ChunkEvent"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +89,35 @@ class RunSpec:
             raise ParameterError(f"t_min must be in [0, t_max={self.t_max}], got {self.t_min}")
 
 
+class WarmStart(NamedTuple):
+    """A full particle state to continue a run from (host arrays).
+
+    position [N, 2] m, velocity [N, 2] m s-1, angular_velocity [N] rad s-1, radius [N] m (to
+    check that it belongs to the same column), pairs [2, C] pair slots, history: per-slot
+    :class:`snowjax.state.ContactHistory` of [C] arrays, time [] s.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    angular_velocity: np.ndarray
+    radius: np.ndarray
+    pairs: np.ndarray
+    history: ContactHistory
+    time: float
+
+
+class ChunkEvent(NamedTuple):
+    """What ``run(..., on_chunk=f)`` passes to ``f`` after every chunk."""
+
+    phase: str  # "transient" | "recording"
+    observation: Any  # snowjax.rollout.Observation
+    state: Any  # snowjax.state.State after the chunk
+    params: Params  # parameters in force at the end of the chunk
+    system: Any
+    config: Config
+    rule: Any
+
+
 @dataclasses.dataclass
 class RunResult:
     spec: RunSpec
@@ -96,6 +144,7 @@ class RunResult:
     final_bond: np.ndarray
     reallocations: int = 0
     frames: int = 0
+    final_state: WarmStart | None = None  # to continue from: run(spec, warm_start=...)
 
 
 def make_params(spec: RunSpec, total_mass: float) -> tuple[Params, float]:
@@ -163,24 +212,86 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     )
 
 
-def run(spec: RunSpec, progress: bool = True) -> RunResult:
+class _Engine(NamedTuple):
+    column: Any
+    sim: Any
+    rule: Any
+    chunks: dict  # chunk length -> compiled chunk, shared by every Runner on this simulator
+    snapshot: Callable  # jitted (state, params) -> cg.Snapshot
+    neighbors: Any  # the list allocated for the packed column
+
+
+@functools.lru_cache(maxsize=4)
+def _engine(cfg: Config, seed: int, rule_name: str, width: float) -> _Engine:
+    """Packed column, simulator and compiled functions for one set-up (cached)."""
+    import jax
+
+    column = build_column(cfg, seed)
+    rule = make_rule(rule_name, width)
+    sim = simulator(column.system, cfg, rule)
+    snap = jax.jit(lambda state, p: snapshot(state, column.system, p, cfg, rule))
+    # One allocation reused by every run: jax-md's NeighborList carries allocation-specific
+    # functions as static PyTree metadata, so a fresh allocation would recompile every chunk.
+    nbrs = sim.builder.allocate(jnp.asarray(column.position, jnp.dtype(cfg.dtype)))
+    return _Engine(column, sim, rule, {}, snap, nbrs)
+
+
+def _warm_state(sim, ws: WarmStart, system, cfg: Config, engine_neighbors):
+    """A State on ``sim`` holding the warm start (history remapped onto a fresh list)."""
+    radius = np.asarray(system.radius)
+    if np.shape(ws.radius) != radius.shape or not np.allclose(ws.radius, radius):
+        raise ValueError("warm_start does not belong to this column: its radii differ from the "
+                         f"packing of the spec's (config, seed) ({np.shape(ws.radius)} disks vs "
+                         f"{radius.shape})")
+    dtype = jnp.dtype(cfg.dtype)
+    position = jnp.asarray(ws.position, dtype)
+    nbrs = sim.builder.rebuild(position, engine_neighbors)  # same capacity, no recompile
+    if bool(nbrs.did_buffer_overflow):
+        nbrs = sim.builder.allocate(position)
+    state = sim.init_fn(position, ws.velocity, ws.angular_velocity, neighbors=nbrs)
+    old = ContactHistory(*(jnp.asarray(h, dtype) for h in ws.history))
+    n = int(radius.shape[0])
+    history, err = remap_history(jnp.asarray(ws.pairs), old, state.neighbors.idx, n)
+    if int(err) != 0:
+        raise ValueError("warm_start: a bonded pair of the warm state is missing from the new "
+                         "neighbour list")
+    step = int(round(float(ws.time) / cfg.dt))
+    return state._replace(history=history, time=jnp.asarray(step * cfg.dt, dtype),
+                          step=jnp.asarray(step, jnp.int32))
+
+
+def run(spec: RunSpec, progress: bool = True, *, schedule=None,
+        warm_start: WarmStart | None = None,
+        on_chunk: Callable[[ChunkEvent], None] | None = None) -> RunResult:
+    """Run ``spec`` (see the module docstring for ``schedule``, ``warm_start``, ``on_chunk``)."""
     cfg = spec.config
     wall0 = _time.perf_counter()
-    column = build_column(cfg, spec.seed)
+    engine = _engine(cfg, int(spec.seed), spec.rule, float(spec.width))
+    column, sim, rule = engine.column, engine.sim, engine.rule
     system = column.system
     total_mass = float(jnp.sum(jnp.where(system.mobile, system.mass, 0.0)))
     params, sigma_ref = make_params(spec, total_mass)
     check_time_step(cfg, params)
-    rule = make_rule(spec.rule, spec.width)
-    sim = simulator(system, cfg, rule)
-    vel = initial_velocity(column.position, np.asarray(system.mobile), spec.start, cfg)
-    state = sim.init_fn(column.position, vel)
-    if spec.start.bonded:
-        state = bond_all_contacts(state, system, cfg.length)
+    if warm_start is not None:
+        state = _warm_state(sim, warm_start, system, cfg, engine.neighbors)
+    else:
+        vel = initial_velocity(column.position, np.asarray(system.mobile), spec.start, cfg)
+        state = sim.init_fn(column.position, vel, neighbors=engine.neighbors)
+        if spec.start.bonded:
+            state = bond_all_contacts(state, system, cfg.length)
     dtype = jnp.dtype(cfg.dtype)
-    p = params.astype(dtype)
+    p = params.astype(dtype) if schedule is None else schedule.astype(dtype)
+    if schedule is not None:
+        check_time_step(cfg, schedule.at(float(state.time)))
     chunk = max(1, int(round(spec.record_interval / cfg.dt)))
     runner = Runner(sim, p, state, chunk_steps=chunk)
+    runner._chunks = engine.chunks  # compiled chunks are shared between runs on one simulator
+    t_start = runner.time
+
+    def notify(phase, o):
+        if on_chunk is not None:
+            on_chunk(ChunkEvent(phase, o, runner.state, p.at(runner.state.time), system, cfg,
+                                rule))
 
     obs_hist: list = []
     frames: list = []
@@ -195,16 +306,17 @@ def run(spec: RunSpec, progress: bool = True) -> RunResult:
     steps0, t_wall = runner.step, _time.perf_counter()
     try:
         # transient: until the kinetic energy is steady (or t_max)
-        while runner.time < spec.t_max - 1e-9:
+        while runner.time - t_start < spec.t_max - 1e-9:
             o = runner.run_chunk()
             obs_hist.append(o)
+            notify("transient", o)
             if bar is not None:
                 now = _time.perf_counter()
                 rate = (runner.step - steps0) / max(now - t_wall, 1e-9)
                 bar.n = o.time
                 bar.set_postfix_str(f"{rate:,.0f} steps/s, KE={o.kinetic_energy:.4g} J/m, "
                                     f"<v>={o.mean_velocity:.3g} m/s, bonds={o.bonds:.0f}")
-            if runner.time + 1e-9 >= spec.t_min:
+            if runner.time - t_start + 1e-9 >= spec.t_min:
                 steady = steady_state([x.time for x in obs_hist],
                                       [x.kinetic_energy for x in obs_hist],
                                       window=spec.steady_window, tolerance=spec.steady_tolerance)
@@ -218,7 +330,8 @@ def run(spec: RunSpec, progress: bool = True) -> RunResult:
         for _ in range(n_frames):
             o = runner.run_chunk()
             obs_hist.append(o)
-            frames.append(snapshot(runner.state, system, p, cfg, rule))
+            notify("recording", o)
+            frames.append(engine.snapshot(runner.state, p.at(runner.state.time)))
             if bar is not None:
                 bar.n = o.time
                 bar.set_postfix_str(f"frame {len(frames)}/{n_frames}, KE={o.kinetic_energy:.4g}")
@@ -246,4 +359,10 @@ def run(spec: RunSpec, progress: bool = True) -> RunResult:
         final_mobile=np.asarray(system.mobile), final_pairs=np.asarray(st.neighbors.idx),
         final_bond=np.asarray(st.history.bond), reallocations=runner.reallocations,
         frames=len(frames),
+        final_state=WarmStart(
+            position=np.asarray(st.position), velocity=np.asarray(st.velocity),
+            angular_velocity=np.asarray(st.angular_velocity),
+            radius=np.asarray(system.radius), pairs=np.asarray(st.neighbors.idx),
+            history=ContactHistory(*(np.asarray(h) for h in st.history)),
+            time=float(st.time)),
     )

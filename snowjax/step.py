@@ -47,8 +47,8 @@ def kinetic_energy(state: State, system: System):
 def needs_rebuild(state: State, sim: Simulator):
     """[] bool: the neighbour criterion asks for a rebuild before the next step (as ``step_fn``)."""
     cfg = sim.config
-    crit = displacement_criterion(state.displacement, state.band, sim.system.mobile,
-                                  sim.builder.n_bands)
+    crit = displacement_criterion(jax.lax.stop_gradient(state.displacement), state.band,
+                                  sim.system.mobile, sim.builder.n_bands)
     return crit >= (1.0 - cfg.rebuild_safety) * cfg.skin
 
 
@@ -76,7 +76,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     mobile = system.mobile
 
     def rebuild(state: State, touching_old=None) -> State:
-        nbrs = builder.rebuild(state.position, state.neighbors)
+        nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
         history, err = remap_history(state.neighbors.idx, state.history, nbrs.idx, n, touching_old)
         err = err | jnp.where(nbrs.did_buffer_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0)
         return state._replace(
@@ -115,7 +115,10 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
 
     def step_fn(state: State, schedule) -> State:
         params = schedule.at(state.time)
-        crit = displacement_criterion(state.displacement, state.band, mobile, builder.n_bands)
+        # the criterion and the list only decide which pairs are looked at: not differentiated
+        # (the sqrt in the criterion has an infinite derivative at zero displacement)
+        crit = displacement_criterion(jax.lax.stop_gradient(state.displacement), state.band,
+                                      mobile, builder.n_bands)
         stale = jnp.where(crit >= config.skin, ErrorCode.STALE_NEIGHBORS, 0).astype(jnp.int32)
         state = state._replace(error=state.error | stale,
                                criterion=jnp.maximum(state.criterion, crit))

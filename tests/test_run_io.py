@@ -129,3 +129,8 @@ def test_steady_state_detects_plateau_not_transient():
     # a shoulder (flat for 10 s) followed by a decay is not a plateau once both windows are seen
     shoulder = np.where(t < 15, 1.0, np.exp(-(t - 15) / 10)) * 1e5
     assert not steady_state(t[t < 25], shoulder[t < 25]).steady
+
+
+def test_steady_state_with_too_few_samples_per_window_is_not_steady():
+    t = np.arange(0, 5, 1.0)
+    assert not steady_state(t, np.ones_like(t), window=1.0).steady

@@ -1,0 +1,222 @@
+"""The paper's qualitative facts on one quick reproduction, the table, and resuming.
+
+One quick ``reproduce`` (module fixture) feeds every test; see :data:`snowjax.reproduce.QUICK`
+for its sizes and why they are what they are.
+"""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from snowjax import reproduce as R
+from snowjax.cli import app
+from snowjax.io import read_dataset
+
+slow = pytest.mark.slow  # the tests that share the quick reproduction
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    summary = R.reproduce(out, quick=True, progress=False, log=lambda s: None)
+    return out, summary
+
+
+def metrics(out, key):
+    ds = read_dataset(out / f"{key}.nc")
+    m = R.profile_metrics(ds["height"].values, ds["velocity"].values, ds.attrs["flow_height_m"],
+                          ds["bond_fraction"].values, ds["density"].values)
+    return ds, m
+
+
+@slow
+def test_every_job_wrote_its_files(quick):
+    out, summary = quick
+    assert not summary.interrupted and not summary.skipped
+    keys = [j.key for j in R.jobs(R.QUICK)]
+    for key in keys:
+        assert (out / f"{key}.nc").exists() or (out / f"{key}.failed.json").exists(), key
+    for n in range(1, 8):
+        assert (out / f"scenario_{n}.png").stat().st_size > 10_000
+        assert (out / f"scenario_{n}_particles.png").stat().st_size > 10_000
+    assert (out / "fig7.png").exists() and (out / "fig10.png").exists()
+    ds = read_dataset(out / "fig10_transition.nc")
+    assert ds["profile_velocity"].dims == ("profile_time", "profile_height")
+    assert ds.attrs["warm_start_from"] == "scenario_1"
+    assert ds.attrs["ramp_bond_strength_end"] > ds.attrs["ramp_bond_strength_start"]
+
+
+@slow
+def test_table_has_one_row_per_job_and_the_columns(quick):
+    out, _ = quick
+    with open(out / "table.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == R.TABLE_COLUMNS
+        rows = list(reader)
+    assert [r["row"] for r in rows] == [j.key for j in R.jobs(R.QUICK)]
+    s1 = rows[0]
+    assert float(s1["slip_velocity_paper"]) == 7.0 and float(s1["surface_velocity_paper"]) == 33
+    rel = float(s1["surface_velocity_rel_diff"])
+    assert rel == pytest.approx((float(s1["surface_velocity_snowjax"]) - 33) / 33, rel=1e-4)
+    assert s1["shape_paper"] == "Bagnold" and s1["shape_snowjax"]
+    md = (out / "table.md").read_text()
+    assert "| scenario_7 |" in md and "quick mode" in md.lower()
+
+
+@slow
+def test_scenario_1_is_sheared(quick):
+    _, m = metrics(quick[0], "scenario_1")
+    assert m.surface_velocity - m.slip_velocity > 0.5 * m.surface_velocity
+    assert m.shape in ("Bagnold", "sheared")
+
+
+@slow
+def test_scenario_7_is_nearly_uniform_in_height(quick):
+    ds, m = metrics(quick[0], "scenario_7")
+    assert R.recording_mean_velocity(ds) > R.V_STOPPED  # a moving plug, not a stopped pile
+    assert m.shape == "plug"
+    assert abs(m.surface_velocity - m.slip_velocity) < 0.15 * m.surface_velocity
+
+
+@slow
+def test_scenario_2_is_slower_than_scenario_1(quick):
+    """Holds in quick mode (3 s of flow), but as an early-time effect: scenario 2's packed column
+    starts with most contacts bonded and those bonds break over the first seconds. In long runs
+    snowjax gives the two nearly the same velocities (2 % apart at t = 110 s, the paper: 25 %);
+    see the module docstring of snowjax.reproduce. This test does not confirm the paper's
+    steady-state claim."""
+    ds1, m1 = metrics(quick[0], "scenario_1")
+    ds2, m2 = metrics(quick[0], "scenario_2")
+    assert R.recording_mean_velocity(ds2) < R.recording_mean_velocity(ds1)
+    assert m2.surface_velocity < m1.surface_velocity
+
+
+@slow
+def test_scenario_5_slab_keeps_its_bonds_above_a_sheared_layer(quick):
+    """Needs the paper's column height: on the CLI's 0.8 m quick column the slab fragments."""
+    ds, m = metrics(quick[0], "scenario_5")
+    bonds = ds["bond_count"].values
+    assert bonds[-1] > 0.5 * bonds[0]  # most of the initial bonds survive
+    assert m.bond_fraction_upper > 0.8  # the slab above the basal layer is bonded
+    assert m.bond_fraction_lower < m.bond_fraction_upper
+    assert m.shape == "two-layer"  # sheared basal layer under a block
+
+
+@slow
+def test_higher_ground_friction_is_not_faster(quick):
+    out, _ = quick
+    for v_ini in (0, 1):
+        pts = []
+        for mu in R.QUICK.fig7_mu_g:
+            ds = read_dataset(out / f"fig7a_v{v_ini}_mug{mu:.2f}.nc")
+            pts.append((mu, R.recording_mean_velocity(ds)))
+        v = np.array([p[1] for p in sorted(pts)])
+        assert np.all(np.diff(v) <= 0.05 * np.abs(v[:-1]) + 0.05), (v_ini, pts)
+
+
+@slow
+def test_resume_skips_finished_jobs(quick):
+    out, first = quick
+    again = R.reproduce(out, quick=True, progress=False, log=lambda s: None)
+    assert again.ran == []
+    assert sorted(again.skipped) == sorted(first.ran)
+    # another mode's job is not "done" in this directory
+    other = {j.key: j for j in R.jobs(R.FULL)}["scenario_1"]
+    assert not R.job_done(out / "scenario_1.nc", other)
+
+
+@slow
+def test_cli_reproduce_resumes(quick):
+    out, _ = quick
+    res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "ran 0" in res.output and "skipped" in res.output
+    # a partial invocation keeps every finished job in the table
+    res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(out), "--no-progress",
+                                   "--only", "fig10"])
+    assert res.exit_code == 0, res.output
+    assert "[2/2] fig10_transition" in res.output  # its dependency scenario_1 is included
+    with open(out / "table.csv") as f:
+        assert len(list(csv.DictReader(f))) == len(R.jobs(R.QUICK))
+    res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(out), "--only", "s9"])
+    assert res.exit_code == 2 and "unknown job or study" in res.output
+
+
+@slow
+def test_an_interrupted_file_is_rerun(quick, tmp_path):
+    out, _ = quick
+    key = f"fig7a_v0_mug{R.QUICK.fig7_mu_g[-1]:.2f}"
+    job = {j.key: j for j in R.jobs(R.QUICK)}[key]
+    ds = read_dataset(out / f"{key}.nc")
+    ds.attrs["status"] = "interrupted"
+    from snowjax.io import write_dataset
+
+    write_dataset(ds, tmp_path / f"{key}.nc")
+    assert not R.job_done(tmp_path / f"{key}.nc", job)
+    assert json.loads(ds.attrs["reproduce_job"])["key"] == key
+
+
+# The classifier on synthetic profiles (no simulation)
+
+Y = np.arange(15) * 0.08
+H = 1.1
+
+
+@pytest.mark.parametrize("name, u, shape", [
+    ("Bagnold", 2 + 10 * (1 - (1 - np.clip(Y / H, 0, 1)) ** 1.5), "Bagnold"),
+    ("linear", 2 + 10 * np.clip(Y / H, 0, 1), "sheared"),
+    ("two-layer", 2 + 8 * np.clip(Y / 0.4, 0, 1) + 0.3 * np.clip(Y / H, 0, 1), "two-layer"),
+    ("plug", 2 + 0.1 * np.clip(Y / H, 0, 1), "plug"),
+    ("stopped", 0.01 + 0.0 * Y, "stopped"),
+])
+def test_shape_classifier(name, u, shape):
+    u = np.where(Y > 0, u, np.nan)
+    got, share, y90 = R.classify_shape(Y, u, H)
+    assert got == shape, (name, share, y90)
+    if shape == "two-layer":
+        assert 0.3 < y90 < 0.45
+
+
+def test_slip_and_surface_velocity_definitions():
+    u = np.where(Y > 0, 1.0 + Y * 10, np.nan)
+    u[-2:] = 99.0  # saltation above the flow height is left out of the surface velocity
+    m = R.profile_metrics(Y, u, 0.9)
+    assert m.slip_velocity == pytest.approx(1.0 + 0.08 * 10)
+    assert m.surface_velocity == pytest.approx(1.0 + 0.88 * 10)
+    assert m.max_velocity == 99.0
+
+
+@slow
+def test_warm_start_continues_the_same_trajectory():
+    """run(warm_start=...) restores the full state (positions, velocities, spins, contact and
+    bond history): in float64 a run split in two equals the run in one piece to round-off,
+    while dropping the contact history does not (the transition of Fig 10 relies on this)."""
+    import dataclasses
+
+    from snowjax.cli import quick_spec
+    from snowjax.run import RunSpec, run
+    from snowjax.state import ContactHistory
+
+    base = quick_spec(RunSpec(eta_a=1.0, eta_f=1.0))
+    base = dataclasses.replace(base, config=base.config.replace(dtype="float64"))
+
+    def spec(t):
+        return dataclasses.replace(base, t_min=t, t_max=t, record_duration=0.1, steady_window=0.3)
+
+    first = run(spec(0.2), progress=False)  # 0.2 s + 0.1 s recording
+    assert first.final_state.time == pytest.approx(0.3)
+    second = run(spec(0.1), progress=False, warm_start=first.final_state)
+    whole = run(spec(0.4), progress=False)
+    assert second.times[0] == pytest.approx(0.4) and second.times[-1] == pytest.approx(0.5)
+    assert whole.times[-1] == pytest.approx(0.5)
+    m = whole.final_mobile
+    np.testing.assert_allclose(second.final_position[m], whole.final_position[m], atol=1e-8)
+    assert second.kinetic_energy[-1] == pytest.approx(whole.kinetic_energy[-1], rel=1e-8)
+    hist = first.final_state.history
+    amnesic = first.final_state._replace(
+        history=ContactHistory(*(np.zeros_like(h) for h in hist)))
+    other = run(spec(0.1), progress=False, warm_start=amnesic)
+    assert abs(other.kinetic_energy[-1] / whole.kinetic_energy[-1] - 1) > 1e-4

@@ -1,0 +1,185 @@
+"""Batched sweeps: vmap consistency with single runs, per-member failures, the Dataset, the
+`snowjax sweep` command and its resume, and the batch split over two host devices."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import snowjax.sweep as sweep_mod
+from snowjax.params import Config
+from snowjax.run import RunSpec
+from snowjax.setup import Column, Start
+from snowjax.step import simulator
+from snowjax.sweep import BatchEngine, SweepSpec
+from snowjax.system import make_system
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def lattice_column(config: Config, seed: int = 0, rows: int = 8) -> Column:
+    """A cheap stand-in for the packing (no FIRE/anneal compile): ``rows`` rows of slightly
+    polydisperse disks on a triangular lattice over the ground row, ~12 per row at L = 0.96 m."""
+    rng = np.random.default_rng(seed)
+    nx = int(round(config.length / 0.08))
+    pos = np.concatenate([np.stack([(np.arange(nx) + 0.5 * ((k + 1) % 2)) * config.length / nx,
+                                    np.full(nx, 0.0689 * (k + 1))], -1) for k in range(rows)])
+    radii = rng.uniform(0.0385, 0.0415, pos.shape[0])
+    ng = config.n_ground
+    ground = np.stack([(np.arange(ng) + 0.5) * 2 * config.ground_radius, np.zeros(ng)], -1)
+    radius = np.concatenate([radii, np.full(ng, config.ground_radius)])
+    mobile = np.arange(radius.size) < pos.shape[0]
+    system = make_system(radius, mobile, config)
+    return Column(system, np.concatenate([pos, ground]), int(pos.shape[0]), 0.8, 0.0, seed)
+
+
+CFG = Config(length=0.96, height=0.6, dtype="float64", dt=1e-4)
+BASE = RunSpec(config=CFG, rule="smooth", width=0.1, start=Start(v_ini=1.0, bonded=True),
+               t_min=0.02, t_max=0.03, record_interval=0.01, record_duration=0.02,
+               steady_window=0.02)
+
+
+@pytest.fixture(scope="module")
+def column():
+    return lattice_column(CFG)
+
+
+def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
+    engine = BatchEngine(column, BASE)
+    good = engine.params([0.3, 3.0], [1.0, 0.3], [0.5, 0.3])
+    # member 2 is unstable: E = 1e11 Pa makes dt ~ 20 / omega (it blows up within a few steps)
+    bad = jax.tree_util.tree_map(lambda v: v[:1], good)._replace(
+        youngs_modulus=jnp.asarray([1e11], jnp.float64))
+    params = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), good, bad)
+    states = engine.init(3)
+    for _ in range(2):
+        states, obs = engine.run_chunk(states, params, 50)
+    err = np.asarray(states.error)
+    assert err[0] == 0 and err[1] == 0 and err[2] != 0
+    assert np.all(np.isfinite(np.asarray(states.position[2])))  # frozen at its last good state
+    assert int(states.step[2]) < 100 and int(states.step[0]) == 100
+    assert int(np.asarray(states.rebuilds)[:2].max()) >= 1  # rebuilds happened in the batch
+
+    # the same members alone, with the plain simulator (its own lax.cond rebuilds). The batch
+    # sums forces in another order (vmapped scatter-add), and the bonded packing amplifies the
+    # rounding by ~1e3 per 100 steps (1e-18 after 20 steps, 1e-15 m after 100, 1e-7 m after 300):
+    # hence a short horizon and tolerances ~1e4 above the observed differences
+    sim = simulator(column.system, CFG, engine.rule)
+    run = jax.jit(lambda s, p: jax.lax.fori_loop(0, 100, lambda k, s: sim.step_fn(s, p), s))
+    for m in range(2):
+        p = jax.tree_util.tree_map(lambda v, m=m: v[m], params)
+        alone = run(engine.start, p)
+        assert int(alone.error) == 0
+        assert int(alone.rebuilds) == int(states.rebuilds[m])
+        np.testing.assert_allclose(np.asarray(states.position[m]), np.asarray(alone.position),
+                                   rtol=0, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(states.velocity[m]), np.asarray(alone.velocity),
+                                   rtol=0, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(states.history.bond[m]),
+                                   np.asarray(alone.history.bond), atol=1e-10)
+    # and the members differ from each other (the batch is not one run copied)
+    assert abs(obs[0, 3] - obs[1, 3]) > 1.0
+
+
+def _cli(tmp_path, monkeypatch, *extra):
+    monkeypatch.setattr(sweep_mod, "build_column", lambda cfg, seed: lattice_column(cfg, seed))
+    from snowjax.cli import app
+
+    args = ["sweep", "--eta-a", "0.3,3", "--eta-f", "1", "--mu-g", "0.3,0.5", "--rule",
+            "smooth", "--width", "0.1", "--quick", "--dtype", "float64", "--t-max", "0.02",
+            "--record-interval", "0.01", "--record-duration", "0.01", "--batch-size", "2",
+            "--no-progress", "--out", str(tmp_path / "sweep.nc"), *extra]
+    return CliRunner().invoke(app, args)
+
+
+def test_sweep_command_writes_the_dataset_and_resumes_without_redoing(tmp_path, monkeypatch):
+    from snowjax.io import read_dataset
+
+    calls = []
+    real = sweep_mod.run_batch
+    monkeypatch.setattr(sweep_mod, "run_batch",
+                        lambda *a, **k: calls.append(int(a[2])) or real(*a, **k))
+    res = _cli(tmp_path, monkeypatch, "--max-batches", "1")  # "interrupted" after one batch
+    assert res.exit_code == 0, res.output
+    assert "2/4 members done" in res.output
+    first = read_dataset(tmp_path / "sweep.nc")
+    assert set(first["velocity"].dims) == {"eta_a", "eta_f", "mu_g", "height"}
+    assert first["velocity"].dims == ("eta_a", "eta_f", "mu_g", "height")
+    st = first["status"].values
+    assert list(st.ravel()) == ["not-steady", "not-steady", "pending", "pending"]
+    assert np.all(np.isnan(first["velocity"].values[1]))
+
+    res = _cli(tmp_path, monkeypatch)  # resume: only the pending batch runs
+    assert res.exit_code == 0, res.output
+    assert calls == [2, 2]
+    ds = read_dataset(tmp_path / "sweep.nc")
+    assert all(s == "not-steady" for s in ds["status"].values.ravel())
+    # finished members are untouched, new ones filled with profiles that start at the base
+    np.testing.assert_array_equal(ds["velocity"].values[0], first["velocity"].values[0])
+    v = ds["velocity"].values
+    assert np.all(np.isfinite(v[..., 1])) and np.all(v[..., 1] > 0.0)
+    assert np.all(ds["steps"].values == 300)
+    assert ds.attrs["rule"] == "smooth" and ds.attrs["width"] == 0.1
+    for name in ("final_mean_velocity", "final_bond_count", "flow_height", "error_code"):
+        assert ds[name].dims == ("eta_a", "eta_f", "mu_g")
+    # more ground friction, slower block; eta_a and mu_g members really differ
+    vm = ds["final_mean_velocity"].values
+    assert np.all(vm[:, :, 0] > vm[:, :, 1])
+    # a different sweep under the same name is refused, not mixed in
+    res = _cli(tmp_path, monkeypatch, "--width", "0.2")
+    assert res.exit_code == 2 and "different sweep" in res.output
+
+
+TWO_DEVICES = textwrap.dedent("""
+    import json, os, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    sys.path.insert(0, os.environ["SNOWJAX_TESTS"])
+    from tests.test_sweep import BASE, lattice_column, CFG
+    import dataclasses
+    from snowjax.sweep import SweepSpec, run_sweep
+    col = lattice_column(CFG)
+    base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
+    sw = SweepSpec((0.3, 3.0), (1.0,), (0.3,), base=base, batch_size=2)
+    two = run_sweep(sw, column=col)
+    one = run_sweep(sw, column=col, devices=jax.devices()[:1])
+    print(json.dumps({"devices": len(jax.devices()),
+                      "two": two["final_mean_velocity"].values.ravel().tolist(),
+                      "one": one["final_mean_velocity"].values.ravel().tolist(),
+                      "bonds2": two["final_bond_count"].values.ravel().tolist(),
+                      "bonds1": one["final_bond_count"].values.ravel().tolist(),
+                      "status": [str(s) for s in two["status"].values.ravel()]}))
+""")
+
+
+def test_batch_split_over_two_host_devices_matches_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               SNOWJAX_TESTS=ROOT, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True,
+                         text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 2
+    assert all(s != "pending" and not s.startswith("failed") for s in r["status"])
+    # sub-batches of 1 per device against one batch of 2: the summation order differs and the
+    # packing amplifies the rounding over the 200 steps to ~1e-9 in <v> and ~2e-6 in the bond
+    # sum (see the vmap test above); the two members differ by ~50 %
+    np.testing.assert_allclose(r["two"], r["one"], rtol=1e-6)
+    np.testing.assert_allclose(r["bonds2"], r["bonds1"], rtol=1e-4)
+    assert abs(r["bonds2"][0] - r["bonds2"][1]) > 1.0  # two different members
+
+
+def test_sweep_spec_rejects_bad_grids():
+    with pytest.raises(ValueError, match="distinct"):
+        SweepSpec((1.0, 1.0), (1.0,), (0.5,), base=BASE)
+    with pytest.raises(ValueError, match="eta_a must be in"):
+        SweepSpec((0.0,), (1.0,), (0.5,), base=BASE)
+    with pytest.raises(ValueError, match="mu_g must be in|ground friction"):
+        SweepSpec((1.0,), (1.0,), (1.5,), base=BASE)
