@@ -30,8 +30,9 @@ PROFILE_VARS = {
     "velocity": ("m s-1", "mean downslope velocity u_x over x and time"),
     "velocity_std": ("m s-1", "standard deviation of u_x over x and time"),
     "velocity_y": ("m s-1", "mean slope-normal velocity u_y"),
-    "density": ("kg m-2", "coarse-grained mass density (per m of depth)"),
-    "volume_fraction": ("1", "coarse-grained solid area fraction"),
+    "density": ("kg m-2", "coarse-grained mass density (per m of depth), mass-conserving "
+                          "cell average"),
+    "volume_fraction": ("1", "coarse-grained solid area fraction, mass-conserving cell average"),
     "pressure": ("Pa", "pressure P = trace(sigma)/2, compression positive"),
     "pressure_std": ("Pa", "standard deviation of the pressure over x and time"),
     "stress_xx": ("Pa", "total stress sigma_xx (contact + kinetic)"),

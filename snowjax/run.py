@@ -192,19 +192,27 @@ class ProfileSet(NamedTuple):
 
 
 def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
-    """The paper's averaging: Lucy kernel h = 1.2 r_bar on a 2 r_bar grid, mean over x and t."""
+    """The paper's averaging: Lucy kernel h = 1.2 r_bar on a 2 r_bar grid, mean over x and t.
+
+    Velocity, stress, pressure and bonds use the paper's 2D grid; density and volume fraction
+    use the mass-conserving cell average (see the comment below).
+    """
     import jax
 
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
     top = float(jnp.max(stacked.positions[..., 1])) + cfg.r_max
     y_grid, dx, h = cg.default_grid(top, cfg.r_mean)
     pr = cg.profiles(stacked, cfg.length, y_grid, dx, h)
+    # Density and volume fraction from the mass-conserving variant (kernel averaged exactly over
+    # x and over each y cell): point samples of a kernel narrower than the grid spacing alias
+    # the layering next to the ground (the 2D-grid volume fraction exceeded 1 there).
+    cons = cg.profiles(stacked, cfg.length, y_grid, dx, h, x_averaged=True, y_binned=True)
     a = lambda x: np.asarray(x, dtype=float)  # noqa: E731
     st = a(pr.stress)
     return ProfileSet(
         height=a(pr.y), velocity=a(pr.velocity_x), velocity_std=a(pr.velocity_x_std),
-        velocity_y=a(pr.velocity_y), density=a(pr.density),
-        volume_fraction=a(pr.volume_fraction), pressure=a(pr.pressure),
+        velocity_y=a(pr.velocity_y), density=a(cons.density),
+        volume_fraction=a(cons.volume_fraction), pressure=a(pr.pressure),
         contact_pressure=a(pr.contact_pressure), kinetic_pressure=a(pr.kinetic_pressure),
         stress_xx=st[..., 0, 0], stress_xy=st[..., 0, 1], stress_yy=st[..., 1, 1],
         bond_fraction=a(pr.bond_fraction), bond_density=a(pr.bond_density),

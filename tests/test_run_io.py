@@ -47,6 +47,9 @@ def test_dataset_contract(quick_file):
     assert np.nanmax(v) > 0.5
     p = ds["pressure"].values
     assert np.nanmax(p[:3]) > np.nanmax(p[-3:])
+    # the mass-conserving volume fraction is physical everywhere, including next to the ground
+    phi = ds["volume_fraction"].values
+    assert np.nanmax(phi) < 0.95 and np.nanmax(phi) > 0.5
 
 
 def test_netcdf_round_trip(quick_file, tmp_path):
