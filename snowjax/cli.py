@@ -68,6 +68,9 @@ def run(
                            start=sc.start, name=f"scenario {sc.number}")
         else:
             spec = RunSpec()
+        if quick:  # first, so that explicit options below override the quick defaults
+            spec = quick_spec(spec)
+            spec = dataclasses.replace(spec, name=spec.name + " (quick)")
         changes = {}
         if eta_a is not None:
             changes["eta_a"] = eta_a
@@ -89,9 +92,6 @@ def run(
         if scenario is None and from_file is None and (eta_a or eta_f or mu_g is not None):
             changes["name"] = "custom"
         spec = dataclasses.replace(spec, **changes)
-        if quick:
-            spec = quick_spec(spec)
-            spec = dataclasses.replace(spec, name=spec.name + " (quick)")
         _ = Start  # re-exported for --from specs
         result = run_flow(spec, progress=progress)
     except (ParameterError, ValueError) as e:
@@ -104,8 +104,15 @@ def run(
            f"wall ({result.wall_time / max(result.steps, 1) * 1e6:.0f} us/step incl. set-up); "
            f"wrote {out}")
     if "velocity" in ds:
+        import numpy as np
+
         v = ds["velocity"].values
-        msg += f"\n  velocity: base {v[0]:.2f} m/s, max {float(max(v)):.2f} m/s"
+        h = ds["height"].values
+        ok = np.isfinite(v)
+        if ok.any():
+            top = ds.attrs.get("flow_height_m", np.nan)
+            msg += (f"\n  velocity: {v[ok][0]:.2f} m/s at {h[ok][0]:.2f} m (lowest point), "
+                    f"max {v[ok].max():.2f} m/s; flow height {top:.2f} m")
     typer.echo(msg)
     if result.status == "interrupted":
         raise typer.Exit(130)

@@ -64,6 +64,10 @@ def _jsonable(obj):
     return obj
 
 
+def _command_line() -> str:
+    return " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
+
+
 def spec_to_json(spec) -> str:
     d = {k: getattr(spec, k) for k in spec.__dataclass_fields__}
     d["start"] = spec.start._asdict()
@@ -112,7 +116,7 @@ def result_to_dataset(result) -> xr.Dataset:
         "references": "Ligneau, Sovilla & Gaume, numerical investigation of the effect of "
                       "cohesion and ground friction on snow avalanche flow regimes",
         "history": f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}: "
-                   f"{' '.join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))}"
+                   f"{_command_line()}"
                    f" (snowjax {__version__})",
         "snowjax_version": __version__,
         "snowjax_spec": spec_to_json(spec),

@@ -225,7 +225,8 @@ def reference_stress(total_mass: float, config: Config, params: Params = Params(
     Args:
       total_mass: mass of the flowing disks per metre of depth [kg].
     """
-    return float(total_mass * params.gravity * math.cos(float(params.slope)) / (2.0 * config.length))
+    weight = total_mass * params.gravity * math.cos(float(params.slope))
+    return float(weight / (2.0 * config.length))
 
 
 def cohesion_from_eta(eta_a, eta_f, sigma_ref: float, r_mean: float):

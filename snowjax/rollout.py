@@ -158,7 +158,8 @@ class SteadyState:
 
 
 def steady_state(times, energy, window: float = 10.0, horizon: float = 10.0,
-                 tolerance: float = 0.03, floor: float = 1e-3, min_time: float = 0.0) -> SteadyState:
+                 tolerance: float = 0.03, floor: float = 1e-3,
+                 min_time: float = 0.0) -> SteadyState:
     """Kinetic-energy plateau test (the paper: "the kinetic energy reaches a steady value").
 
     Two conditions over the last two windows of ``window`` seconds each:

@@ -81,7 +81,8 @@ class RunSpec:
             if not (v > 0 and math.isfinite(v)):
                 raise ParameterError(f"{nm} must be in (0, inf), got {v}")
         if not 0.0 <= self.ground_friction <= 1.0:
-            raise ParameterError(f"ground friction mu_g must be in [0, 1], got {self.ground_friction}")
+            raise ParameterError(
+                f"ground friction mu_g must be in [0, 1], got {self.ground_friction}")
         for nm in ("record_interval", "record_duration", "t_max"):
             if not getattr(self, nm) > 0:
                 raise ParameterError(f"{nm} must be > 0 s, got {getattr(self, nm)}")
@@ -353,7 +354,9 @@ def run(spec: RunSpec, progress: bool = True, *, schedule=None,
     if frames:
         profiles = coarse_grain_frames(frames, cfg)
     st = runner.state
-    arr = (lambda f: np.array([getattr(x, f) for x in obs_hist], dtype=float))
+    def arr(field):
+        return np.array([getattr(x, field) for x in obs_hist], dtype=float)
+
     return RunResult(
         spec=spec, sigma_ref=sigma_ref, params=params, times=arr("time"),
         kinetic_energy=arr("kinetic_energy"), mean_velocity=arr("mean_velocity"),

@@ -22,11 +22,7 @@ def gas(seed=0, n=60, cfg=None, speed=1.5):
 
 def momentum(state, system):
     m = system.mass[:, None]
-    p = jnp.sum(m * state.velocity, axis=0)
-    x = state.position
-    # angular momentum about the origin is not conserved across the periodic wrap; use
-    # the total torque-free quantity: sum I omega + sum (x_unwrapped cross m v) is checked below
-    return np.asarray(p)
+    return np.asarray(jnp.sum(m * state.velocity, axis=0))
 
 
 def test_linear_momentum_conserved_with_contacts_and_bonds():

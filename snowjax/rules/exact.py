@@ -5,8 +5,6 @@ Breakage when sigma >= sigma_b or tau >= tau_b; formation when F_c > F_a (strict
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
-
 
 class ExactRule(NamedTuple):
     def survival(self, sigma, tau, sigma_b, tau_b):
