@@ -26,9 +26,8 @@ def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
     Works on single vectors and on arrays of vectors ([..., 2]). With ``use_jax_md_wrap`` the
     x component uses ``jax_md.space.periodic_displacement`` / ``periodic_shift`` verbatim; by
     default it uses the same minimum-image convention written with ``round`` / ``floor``
-    instead of ``jnp.mod``: on this CPU XLA lowers ``mod`` to a scalar libm call, 22.7 us per
-    6000 pairs against 0.6 us (``benchmarks/space_wrap.py``), which made the wrap alone a
-    third of the force kernel. Both agree to rounding (tests/test_space.py).
+    instead of ``jnp.mod``: on this CPU XLA lowers ``mod`` to a scalar libm call, 16.7 us per
+    6000 pairs against 0.8 us (``python benchmarks/space_wrap.py``). Both agree to rounding (tests/test_space.py).
     """
     if use_jax_md_wrap:
 
