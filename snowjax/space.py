@@ -27,7 +27,8 @@ def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
     x component uses ``jax_md.space.periodic_displacement`` / ``periodic_shift`` verbatim; by
     default it uses the same minimum-image convention written with ``round`` / ``floor``
     instead of ``jnp.mod``: on this CPU XLA lowers ``mod`` to a scalar libm call, 16.7 us per
-    6000 pairs against 0.8 us (``python benchmarks/space_wrap.py``). Both agree to rounding (tests/test_space.py).
+    6000 pairs against 0.8 us (``python benchmarks/space_wrap.py``). Both agree to rounding
+    (tests/test_space.py).
     """
     if use_jax_md_wrap:
 
