@@ -32,7 +32,10 @@ from .contact import (
 from .params import Config, Params
 from .state import ContactHistory, System
 
-__all__ = ["PairResult", "pair_interactions", "safe_norm"]
+__all__ = ["BOND_FLOOR", "PairResult", "pair_interactions", "safe_norm"]
+
+BOND_FLOOR = 1e-6
+"""Bond states at or below this are set to 0 (broken); see :func:`pair_interactions`."""
 
 
 def safe_norm(v, eps):
@@ -135,12 +138,17 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     contact_force = jnp.sqrt(fn * fn + fs * fs)
     can_bond = touching & ~ground
     formed = jnp.where(can_bond, rule.formation(contact_force, params.bond_force), 0.0)
+    # Bond states below BOND_FLOOR are broken (exactly 0). The smooth rules' logistic tails never
+    # reach 0 in floating point, and a remnant of 1e-31 would keep a separated pair "bonded"
+    # (and trip the lost-bond check at the next rebuild) while carrying no load. The exact rule
+    # (states 0 or 1) is unaffected; the dropped contributions are below 1e-6 of a bond.
+    kept = jnp.where(kept > BOND_FLOOR, kept, 0.0)
+    formed = jnp.where(formed > BOND_FLOOR, formed, 0.0)
     bond = jnp.maximum(kept, formed)
     # Forces applied now: the surviving fraction of the beam. The stored beam load is rescaled
     # so that a newly formed fraction starts from zero load.
     fb_n_now, fb_s_now, m_b_now = kept * fb_n, kept * fb_s, kept * m_b
-    # 1e-30, not 0: smooth-rule states of ~1e-200 would make d(kept/bond) = inf * 0 = NaN
-    live = bond > 1e-30
+    live = bond > 0.0  # i.e. > BOND_FLOOR: kept / bond stays finite, and so do its derivatives
     scale = jnp.where(live, kept / jnp.where(live, bond, 1.0), 0.0)
     new_history = ContactHistory(
         shear=fs_spring,

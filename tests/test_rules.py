@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from snowjax.forces import pair_interactions
+from snowjax.forces import BOND_FLOOR, pair_interactions
 from snowjax.params import Config, Params, cohesion_from_eta, reference_stress
 from snowjax.rules import ExactRule, SmoothRule
 from snowjax.setup import bond_all_contacts
@@ -197,7 +197,8 @@ def _at_common_times(series_dt, series_half):
 def test_bond_state_does_not_depend_on_the_time_step_at_equal_load():
     """A pre-formed bond pulled up and down (breakage) and a contact pressed up and down
     (formation), each sampled with dt and dt/2: the smooth bond state at equal load is the
-    same, and it is the rule applied to the running extreme of the load."""
+    same, and it is the rule applied to the running extreme of the load (0 at or below
+    BOND_FLOOR)."""
     p = _kin_params()
     w = 0.05
     rule = SmoothRule(w)
@@ -227,6 +228,7 @@ def test_bond_state_does_not_depend_on_the_time_step_at_equal_load():
         else:
             np.testing.assert_allclose(f2[1::2], f1, rtol=1e-9)
             expected = np.asarray(rule.formation(jnp.maximum.accumulate(jnp.asarray(f1)), F_A))
+        expected = np.where(expected > BOND_FLOOR, expected, 0.0)  # states <= floor are broken
         np.testing.assert_allclose(b1, expected, rtol=1e-10, atol=1e-13)
         # the history crossed the threshold: the state ends far from where it started
         assert (b1[-1] < 0.3) if name == "breakage" else (b1[-1] > 0.7)
@@ -236,6 +238,28 @@ def test_bond_state_does_not_depend_on_the_time_step_at_equal_load():
             surv2 = np.asarray(rule.survival(jnp.asarray(s2), 0 * s2, SIGMA_B, 0.5 * SIGMA_B))
             mult1, mult2 = np.cumprod(surv1), np.cumprod(surv2)[1::2]
             assert np.max(np.abs(mult1 - mult2)) > 1e-2
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_smooth_bond_pulled_far_past_its_strength_ends_exactly_broken(dtype):
+    """The logistic tail never reaches 0 in floating point (sigmoid(-70) = 4e-31 in fp32); a
+    remnant like that used to stay as the bond state of a separated pair with zeroed beam loads
+    (so it could never decay further) and trip the lost-bond check at the next rebuild. States
+    at or below BOND_FLOOR are broken: the state reaches exactly 0 and stays there."""
+    p = _kin_params()
+    rule = SmoothRule(0.05)
+    d_b = SIGMA_B * 2 * R / 1.0e6  # beam extension at sigma = sigma_b
+    gaps, speeds = _triangle(1e-5, [1e-9, 1e-9 + 6.0 * d_b])  # to 6 sigma_b in tension
+    b, sigma, _ = (np.asarray(a) for a in _kinematic_scan(HIST_CFG, rule, gaps, speeds,
+                                                          zero_history(bond=1.0), p))
+    if dtype == "float32":  # the same survival values in fp32, as the fp32 simulator sees them
+        surv = np.asarray(rule.survival(jnp.asarray(sigma, jnp.float32), jnp.float32(0.0),
+                                        jnp.float32(SIGMA_B), jnp.float32(0.5 * SIGMA_B)))
+        assert 0.0 < surv.min() < BOND_FLOOR  # the tail is still positive where it ends
+    assert b[-1] == 0.0
+    first = int(np.argmax(b == 0.0))
+    assert np.all(b[first:] == 0.0) and b[first - 1] > BOND_FLOOR
+    assert sigma[first] / SIGMA_B > 1.0 + 13.0 * 0.05  # the floor is crossed 13 widths out
 
 
 def test_contact_force_is_continuous_in_bond_strength_with_the_smooth_rule():
