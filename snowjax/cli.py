@@ -178,9 +178,12 @@ def _floats(text: str, name: str) -> tuple:
 @app.command()
 def sweep(
     out: Path = typer.Option(..., "--out", help="output netCDF file (resumed if it exists)"),
-    eta_a: str = typer.Option(..., "--eta-a", help="aggregation numbers, e.g. 0.1,1,10"),
-    eta_f: str = typer.Option(..., "--eta-f", help="fragmentation numbers, e.g. 0.1,1,10"),
+    eta_a: str = typer.Option(None, "--eta-a", help="aggregation numbers, e.g. 0.1,1,10"),
+    eta_f: str = typer.Option(None, "--eta-f", help="fragmentation numbers, e.g. 0.1,1,10"),
     mu_g: str = typer.Option("0.5", "--mu-g", help="ground frictions, e.g. 0.3,0.5"),
+    points: str = typer.Option(None, "--points", help="a list of members instead of a grid: "
+                               "'eta_a,eta_f,mu_g;eta_a,eta_f,mu_g;...' (the other cells of "
+                               "their grid stay 'not-requested')"),
     rule: str = typer.Option("smooth", "--rule", help="bond rule: exact | smooth"),
     width: float = typer.Option(0.05, "--width", help="smooth-rule relative width"),
     v_ini: float = typer.Option(1.0, "--v-ini", help="uniform initial velocity [m/s]"),
@@ -190,7 +193,18 @@ def sweep(
     t_max: float = typer.Option(None, "--t-max", help="longest transient [s]"),
     record_interval: float = typer.Option(None, "--record-interval", help="snapshot step [s]"),
     record_duration: float = typer.Option(None, "--record-duration", help="recording [s]"),
+    t_min: float = typer.Option(None, "--t-min", help="shortest transient [s]"),
+    steady_window: float = typer.Option(None, "--steady-window",
+                                        help="kinetic-energy steadiness window [s]"),
+    length: float = typer.Option(None, "--length", help="periodic cell length [m]"),
+    height: float = typer.Option(None, "--height", help="packed column height [m]"),
     quick: bool = typer.Option(False, "--quick", help="small system, short runs (CI-sized)"),
+    scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address (e.g. "
+                                  "tcp://127.0.0.1:8786) to run the batches on; default: in "
+                                  "this process"),
+    warm_start: bool = typer.Option(False, "--warm-start", help="start later members from the "
+                                    "nearest finished member's final state (changes the start "
+                                    "condition; in-process only)"),
     devices: int = typer.Option(0, "--cpu-devices", help="split the batch over this many host "
                                 "CPU devices (0: as configured by XLA_FLAGS)"),
     max_batches: int = typer.Option(None, "--max-batches", hidden=True,
@@ -215,6 +229,9 @@ def sweep(
         spec = dataclasses.replace(spec, config=spec.config.replace(dtype=dtype))
         if quick:
             spec = quick_spec(spec)
+        geometry = {k: v for k, v in (("length", length), ("height", height)) if v is not None}
+        if geometry:
+            spec = dataclasses.replace(spec, config=spec.config.replace(**geometry))
         changes = {}
         if t_max is not None:
             changes.update(t_max=t_max, t_min=min(spec.t_min, t_max))
@@ -222,22 +239,35 @@ def sweep(
             changes.update(record_interval=record_interval)
         if record_duration is not None:
             changes.update(record_duration=record_duration)
+        if t_min is not None:
+            changes.update(t_min=t_min)
+        if steady_window is not None:
+            changes.update(steady_window=steady_window)
         spec = dataclasses.replace(spec, **changes)
         if spec.steady_window < 2 * spec.record_interval:
             spec = dataclasses.replace(spec, steady_window=2 * spec.record_interval)
         from .rules import make_rule
 
         make_rule(rule, width)
-        sw = SweepSpec(_floats(eta_a, "eta-a"), _floats(eta_f, "eta-f"), _floats(mu_g, "mu-g"),
-                       base=spec, batch_size=batch_size)
+        if points is not None:
+            if eta_a is not None or eta_f is not None:
+                _fail("give either --points or --eta-a/--eta-f grids, not both")
+            pts = [_floats(p, "points") for p in points.split(";") if p.strip()]
+            sw = SweepSpec.from_points(pts, base=spec, batch_size=batch_size)
+        elif eta_a is None or eta_f is None:
+            _fail("give the grid with --eta-a and --eta-f (comma-separated), or --points")
+        else:
+            sw = SweepSpec(_floats(eta_a, "eta-a"), _floats(eta_f, "eta-f"),
+                           _floats(mu_g, "mu-g"), base=spec, batch_size=batch_size)
         if dtype == "float64":
             import jax
 
             jax.config.update("jax_enable_x64", True)
-        ds = run_sweep(sw, out=out, progress=progress, max_batches=max_batches)
+        ds = run_sweep(sw, out=out, progress=progress, max_batches=max_batches,
+                       scheduler=scheduler, warm_start=warm_start)
     except (ParameterError, ValueError) as e:
         _fail(str(e))
-    status = ds["status"].values.ravel()
+    status = [s for s in ds["status"].values.ravel() if s != "not-requested"]
     done = sum(1 for s in status if s != "pending")
-    typer.echo(f"sweep: {done}/{status.size} members done "
+    typer.echo(f"sweep: {done}/{len(status)} members done "
                f"({sum(1 for s in status if s.startswith('failed'))} failed); wrote {out}")

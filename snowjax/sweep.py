@@ -75,6 +75,7 @@ class SweepSpec:
     mu_g: tuple
     base: RunSpec = RunSpec()
     batch_size: int = 8
+    points: tuple | None = None  # index triples (i_a, i_f, i_g) to run; None: the whole grid
 
     def __post_init__(self):
         for name in ("eta_a", "eta_f", "mu_g"):
@@ -90,24 +91,55 @@ class SweepSpec:
                              f"record intervals ({b.record_interval} s)")
         if int(self.batch_size) < 1:
             raise ValueError(f"sweep: batch_size must be >= 1, got {self.batch_size}")
-        for a in self.eta_a:  # validate each member through RunSpec's own checks
-            for f in self.eta_f:
-                for g in self.mu_g:
-                    dataclasses.replace(self.base, eta_a=a, eta_f=f, ground_friction=g)
+        if self.points is not None:
+            pts = tuple(tuple(int(i) for i in ix) for ix in self.points)
+            shape = self.shape
+            for ix in pts:
+                if len(ix) != 3 or not all(0 <= i < n for i, n in zip(ix, shape, strict=True)):
+                    raise ValueError(f"sweep: point index {ix} outside the grid {shape}")
+            if not pts:
+                raise ValueError("sweep: points needs at least one member")
+            if len(set(pts)) != len(pts):
+                raise ValueError("sweep: points must be distinct")
+            object.__setattr__(self, "points", tuple(sorted(pts)))
+        for a in self.eta_a:  # validate each value through RunSpec's own checks
+            dataclasses.replace(self.base, eta_a=a)
+        for f in self.eta_f:
+            dataclasses.replace(self.base, eta_f=f)
+        for g in self.mu_g:
+            dataclasses.replace(self.base, ground_friction=g)
 
     @property
     def shape(self) -> tuple[int, int, int]:
         return len(self.eta_a), len(self.eta_f), len(self.mu_g)
 
     def members(self) -> list[tuple[int, int, int]]:
+        """Index triples of the members to run (row-major grid order)."""
+        if self.points is not None:
+            return list(self.points)
         return [tuple(int(i) for i in ix) for ix in np.ndindex(*self.shape)]
+
+    @classmethod
+    def from_points(cls, points, base: RunSpec = RunSpec(), batch_size: int = 8) -> SweepSpec:
+        """A sweep of listed (eta_a, eta_f, mu_g) members: the grid axes are the distinct values,
+        and the cells of the grid that are not listed keep ``status = "not-requested"``."""
+        pts = [tuple(float(v) for v in p) for p in points]
+        if not pts or any(len(p) != 3 for p in pts):
+            raise ValueError("sweep: each point needs three numbers (eta_a, eta_f, mu_g), got "
+                             f"{points!r}")
+        axes = [tuple(sorted({p[k] for p in pts})) for k in range(3)]
+        idx = tuple(tuple(axes[k].index(p[k]) for k in range(3)) for p in pts)
+        return cls(axes[0], axes[1], axes[2], base=base, batch_size=batch_size, points=idx)
 
     def key(self) -> str:
         """Identity of the sweep in a file: grids + shared spec (resume checks it)."""
         from .io import spec_to_json
 
-        return json.dumps({"eta_a": self.eta_a, "eta_f": self.eta_f, "mu_g": self.mu_g,
-                           "base": json.loads(spec_to_json(self.base))}, sort_keys=True)
+        key = {"eta_a": self.eta_a, "eta_f": self.eta_f, "mu_g": self.mu_g,
+               "base": json.loads(spec_to_json(self.base))}
+        if self.points is not None:
+            key["points"] = [list(ix) for ix in self.points]
+        return json.dumps(key, sort_keys=True)
 
 
 def member_params(base: Params, eta_a, eta_f, mu_g, sigma_ref: float, r_mean: float) -> Params:
@@ -249,6 +281,26 @@ class BatchEngine:
 
         return jax.jit(jax.vmap(one))(states)
 
+    def adopt(self, states: list):
+        """Stack member States taken from earlier batches (host or device arrays); members whose
+        neighbour list is smaller than the largest are rebuilt into a list of that size."""
+        caps = [int(np.shape(s.neighbors.idx)[1]) for s in states]
+        big = states[int(np.argmax(caps))]
+        template = jax.tree_util.tree_map(jnp.asarray, big.neighbors)
+        n = int(np.shape(big.position)[0])
+        builder = self.sim.builder
+        out = []
+        for s, cap in zip(states, caps, strict=True):
+            s = jax.tree_util.tree_map(jnp.asarray, s)
+            if cap != max(caps):
+                nbrs = builder.rebuild(s.position, template)
+                hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
+                s = s._replace(neighbors=nbrs, history=hist,
+                               displacement=jnp.zeros_like(s.displacement),
+                               band=builder.bands(s.position))
+            out.append(s)
+        return _stack(out)
+
     def run_chunk(self, states, params, n_steps: int, max_reallocations: int = 8):
         batch = int(states.position.shape[0])
         good = states
@@ -272,12 +324,18 @@ def _member_status(code: int, steady: bool) -> str:
     return "complete" if steady else "not-steady"
 
 
-def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None) -> list[dict]:
+def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
+              start=None) -> list[dict]:
     """Run one batch (members [B], of which the first ``n_live`` are real) to steady state and
-    record it. Returns one dict of results per real member."""
+    record it. Returns one dict of results per real member (``"state"``: its final State on the
+    host, for warm starts). ``start``: batched States to start from instead of the common start
+    (warm starts; their clocks are reset to 0 so that t_min and t_max count from the start)."""
     spec, cfg = engine.spec, engine.config
     batch = int(params.bond_force.shape[0])
-    states = engine.init(batch)
+    if start is None:
+        states = engine.init(batch)
+    else:
+        states = start._replace(time=jnp.zeros_like(start.time), step=jnp.zeros_like(start.step))
     chunk = max(1, int(round(spec.record_interval / cfg.dt)))
     t, times, series = 0.0, [], []
     steady = [None] * batch
@@ -307,7 +365,8 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None) -
     out = []
     for m in range(n_live):
         res = {"error_code": int(err[m]), "steps": int(np.asarray(states.step)[m]),
-               "final": series[-1][m]}
+               "final": series[-1][m],
+               "state": jax.tree_util.tree_map(lambda x, m=m: np.asarray(x[m]), states)}
         st = steady[m]
         res["steady_time"] = float(st.time) if st is not None else float("nan")
         res["status"] = _member_status(int(err[m]), st is not None and st.steady)
@@ -357,8 +416,12 @@ def empty_dataset(sw: SweepSpec, sigma_ref: float) -> xr.Dataset:
                    {"units": u, "long_name": ln}) for name, (u, ln) in PROFILE_VARS.items()}
     for name, (u, ln, dt, fill) in SCALARS.items():
         data[name] = (dims, np.full(shape, fill, dtype=dt), {"units": u, "long_name": ln})
-    data["status"] = (dims, np.full(shape, "pending", dtype=object),
-                      {"long_name": "member status: pending | complete | not-steady | failed: ..."})
+    status = np.full(shape, "pending" if sw.points is None else "not-requested", dtype=object)
+    for ix in sw.members():
+        status[ix] = "pending"
+    data["status"] = (dims, status,
+                      {"long_name": "member status: pending | complete | not-steady | "
+                                    "failed: ... | not-requested"})
     b = sw.base
     attrs = {
         "title": "snowjax sweep", "Conventions": "CF-1.10", "snowjax_version": __version__,
@@ -408,12 +471,134 @@ def _read_existing(path: Path, sw: SweepSpec):
     return ds
 
 
+def _batch_size(sw: SweepSpec, ndev: int, live: int | None = None) -> int:
+    """Members per compiled batch: ``sw.batch_size`` (or ``live``, for a short last batch)
+    rounded up to a multiple of the device count."""
+    b = int(sw.batch_size) if live is None else int(live)
+    return int(math.ceil(b / ndev) * ndev) if ndev > 1 else b
+
+
+def _batches(sw: SweepSpec, todo: list, ndev: int) -> list[list]:
+    size = _batch_size(sw, ndev)
+    return [todo[k:k + size] for k in range(0, len(todo), size)]
+
+
+def _member_values(sw: SweepSpec, ix) -> tuple[float, float, float]:
+    a, f, g = ix
+    return sw.eta_a[a], sw.eta_f[f], sw.mu_g[g]
+
+
+def _run_members(engine: BatchEngine, sw: SweepSpec, members: list, tick=None,
+                 start=None) -> list[dict]:
+    """Run the listed members as one batch (padded with copies of the last one up to a multiple
+    of the device count)."""
+    live = len(members)
+    batch = _batch_size(sw, len(engine.devices), live)
+    padded = list(members) + [members[-1]] * (batch - live)
+    g = np.array([_member_values(sw, ix) for ix in padded])
+    params = engine.params(g[:, 0], g[:, 1], g[:, 2])
+    if start is not None:
+        start = engine.adopt(list(start) + [start[-1]] * (batch - live))
+    return run_batch(engine, params, live, progress=tick, start=start)
+
+
+def _nearest_done(sw: SweepSpec, ix, done: dict):
+    """The finished member nearest to ``ix`` in (log10 eta_a, log10 eta_f, mu_g / 0.2)."""
+    if not done:
+        return None
+    a, f, g = _member_values(sw, ix)
+
+    def dist(jx):
+        b, e, h = _member_values(sw, jx)
+        return (math.log10(a / b) ** 2 + math.log10(f / e) ** 2 + ((g - h) / 0.2) ** 2, jx)
+
+    return min(dist(jx) for jx in done)[1]
+
+
+# -- distributed execution (Dask) ------------------------------------------------------------
+
+_WORKER_ENGINES: dict = {}
+
+
+def _dask_batch(sw: SweepSpec, column: Column, members: list) -> tuple[list, list[dict]]:
+    """Run one batch on a Dask worker: the engine (simulator and compiled chunks) is cached in
+    the worker process per (shared spec, packing), so later batches reuse the compilation."""
+    if jnp.dtype(sw.base.config.dtype) == jnp.float64:
+        jax.config.update("jax_enable_x64", True)
+    # the packing travels as NumPy arrays and becomes JAX arrays only now, after x64 is on (a
+    # float64 array unpickled into a worker without x64 would be truncated to float32)
+    column = _tree_to(jnp.asarray, column)
+    from .io import spec_to_json
+
+    key = (spec_to_json(sw.base), np.asarray(column.position).tobytes())
+    engine = _WORKER_ENGINES.get(key)
+    if engine is None:
+        _WORKER_ENGINES.clear()
+        engine = _WORKER_ENGINES[key] = BatchEngine(column, sw.base)
+    results = _run_members(engine, sw, members)
+    for r in results:
+        r.pop("state", None)  # the driver keeps no states for remote batches
+    return members, results
+
+
+def _tree_to(fn, tree):
+    return jax.tree_util.tree_map(lambda x: fn(x) if hasattr(x, "shape") else x, tree)
+
+
+def _connect(scheduler):
+    from distributed import Client
+
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    try:
+        return Client(scheduler, timeout="30s"), True
+    except OSError as e:
+        raise ValueError(f"sweep: cannot reach the Dask scheduler at {scheduler!r} ({e}); "
+                         "give a running scheduler's address, e.g. tcp://127.0.0.1:8786") from e
+
+
+def _remote_batches(sw: SweepSpec, column: Column, batches: list, scheduler):
+    """Yield (members, results) as the batches finish on the Dask cluster."""
+    from distributed import as_completed
+
+    client, own = _connect(scheduler)
+    futures = []
+    try:
+        col = client.scatter(_tree_to(np.asarray, column), broadcast=True)
+        futures = [client.submit(_dask_batch, sw, col, members, pure=False)
+                   for members in batches]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        for fut in futures:
+            fut.cancel()
+        if own:
+            client.close()
+
+
 def run_sweep(sw: SweepSpec, out=None, column: Column | None = None, devices=None,
-              progress: bool = False, max_batches: int | None = None) -> xr.Dataset:
+              progress: bool = False, max_batches: int | None = None, scheduler=None,
+              warm_start: bool = False) -> xr.Dataset:
     """Run every pending member of ``sw``; with ``out`` the file is rewritten after each batch
-    and an existing file of the same sweep is resumed. ``max_batches`` stops early (tests)."""
+    and an existing file of the same sweep is resumed. ``max_batches`` stops early (tests).
+
+    ``scheduler``: None runs the batches in this process, one after the other; a Dask scheduler
+    address (``"tcp://host:8786"``) or a ``distributed.Client`` runs them as tasks on that
+    cluster (the packing is sent once to every worker; each worker compiles once and keeps its
+    engine), and this process merges the results into the file as batches finish, in the same
+    Dataset as in-process.
+
+    ``warm_start``: start each member of the second and later batches from the final state of
+    the nearest member already finished in this call (in log eta_a, log eta_f, mu_g) instead of
+    the common start, which shortens transients between neighbouring members. This *changes
+    the start condition*: flows with hysteresis (plug or sheared depending on how they start)
+    can settle elsewhere, so it is off by default; ``warm_from`` records each member's source.
+    In-process only."""
     from .io import write_dataset
 
+    if warm_start and scheduler is not None:
+        raise ValueError("sweep: warm starts need the in-process engine (the states stay in "
+                         "this process); drop --warm-start or --scheduler")
     base = sw.base
     if column is None:
         column = build_column(base.config, base.seed)
@@ -422,46 +607,60 @@ def run_sweep(sw: SweepSpec, out=None, column: Column | None = None, devices=Non
     ds = _read_existing(out, sw) if out is not None and out.exists() else None
     if ds is None:
         ds = empty_dataset(sw, engine.sigma_ref)
+    if "warm_from" not in ds:
+        ds["warm_from"] = (("eta_a", "eta_f", "mu_g"), np.full(sw.shape, "", dtype=object),
+                           {"long_name": "member whose final state this member started from "
+                                         "(eta_a, eta_f, mu_g); empty: the common start"})
+    else:
+        ds["warm_from"] = ds["warm_from"].astype(object)
     todo = [ix for ix in sw.members() if str(ds["status"].values[ix]) not in DONE
             and not str(ds["status"].values[ix]).startswith("failed")]
-    ndev = len(engine.devices)
-    batch = int(sw.batch_size)
-    if ndev > 1:
-        batch = int(math.ceil(batch / ndev) * ndev)
+    batches = _batches(sw, todo, len(engine.devices) if scheduler is None else 1)
+    if max_batches is not None:
+        batches = batches[:max_batches]
+    ds.attrs["scheduler"] = "in-process" if scheduler is None else "dask"
+    ds.attrs["warm_start"] = int(bool(warm_start))
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(sw.members()), initial=len(sw.members()) - len(todo),
                    unit="member", desc="sweep")
-    done_batches = 0
-    wall0 = _time.perf_counter()
-    try:
-        for k in range(0, len(todo), batch):
-            if max_batches is not None and done_batches >= max_batches:
-                break
-            members = todo[k:k + batch]
-            live = len(members)
-            padded = members + [members[-1]] * (batch - live)
-            g = np.array([[sw.eta_a[a], sw.eta_f[f], sw.mu_g[m]] for a, f, m in padded])
-            params = engine.params(g[:, 0], g[:, 1], g[:, 2])
+    done_states: dict = {}
 
-            def tick(t, bar=bar, label=f"batch {k // batch + 1}"):
+    def local():
+        for k, members in enumerate(batches):
+            def tick(t, label=f"batch {k + 1}/{len(batches)}"):
                 if bar is not None:
                     bar.set_postfix_str(f"{label}: t={t:.2f} s")
 
-            results = run_batch(engine, params, live, progress=tick)
+            start, sources = None, [None] * len(members)
+            if warm_start and done_states:
+                sources = [_nearest_done(sw, ix, done_states) for ix in members]
+                start = [done_states[jx] for jx in sources]
+            results = _run_members(engine, sw, members, tick=tick, start=start)
+            for ix, jx, res in zip(members, sources, results, strict=True):
+                if jx is not None:
+                    res["warm_from"] = "{:g}, {:g}, {:g}".format(*_member_values(sw, jx))
+                if warm_start and not res["error_code"]:
+                    done_states[ix] = res["state"]
+            yield members, results
+
+    source = local() if scheduler is None else _remote_batches(sw, column, batches, scheduler)
+    wall0 = _time.perf_counter()
+    try:
+        for members, results in source:
             for ix, res in zip(members, results, strict=True):
                 _fill(ds, ix, res)
+                ds["warm_from"].values[ix] = res.get("warm_from", "")
             ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
                 _time.perf_counter() - wall0)
             wall0 = _time.perf_counter()
             ds.attrs["neighbor_reallocations"] = int(engine.reallocations)
             if out is not None:
                 write_dataset(sweep_to_dataset(ds), out)
-            done_batches += 1
             if bar is not None:
-                bar.update(live)
+                bar.update(len(members))
     finally:
         if bar is not None:
             bar.close()

@@ -1,6 +1,7 @@
 """Batched sweeps: vmap consistency with single runs, per-member failures, the Dataset, the
 `snowjax sweep` command and its resume, and the batch split over two host devices."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -183,3 +184,60 @@ def test_sweep_spec_rejects_bad_grids():
         SweepSpec((0.0,), (1.0,), (0.5,), base=BASE)
     with pytest.raises(ValueError, match="mu_g must be in|ground friction"):
         SweepSpec((1.0,), (1.0,), (1.5,), base=BASE)
+
+
+def test_points_run_only_the_listed_members_and_warm_starts_come_from_the_nearest(
+        column, monkeypatch):
+    base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
+    sw = SweepSpec.from_points([(0.3, 1.0, 0.3), (3.0, 1.0, 0.5), (3.0, 0.3, 0.5)], base=base,
+                               batch_size=1)
+    assert sw.shape == (2, 2, 2) and len(sw.members()) == 3
+    starts = []
+    real = sweep_mod.run_batch
+    monkeypatch.setattr(sweep_mod, "run_batch",
+                        lambda *a, **k: starts.append(k.get("start")) or real(*a, **k))
+    ds = sweep_mod.run_sweep(sw, column=column, warm_start=True)
+    st = ds["status"].sel(mu_g=0.5).values
+    assert ds["status"].sel(eta_a=0.3, eta_f=1.0, mu_g=0.3).item() == "not-steady"
+    assert sum(s == "not-requested" for s in ds["status"].values.ravel()) == 5
+    assert st[1, 0] == "not-steady" and st[1, 1] == "not-steady"
+    assert np.all(np.isnan(ds["velocity"].sel(eta_a=0.3, mu_g=0.5).values))
+    # members run in grid order: (0.3,1,0.3) cold, then (3,0.3,0.5) from its nearest finished
+    # member (0.3,1,0.3), then (3,1,0.5) from (3,0.3,0.5): log-distance 0.52 < 1.04
+    assert starts[0] is None and starts[1] is not None and starts[2] is not None
+    assert ds["warm_from"].sel(eta_a=3.0, eta_f=0.3, mu_g=0.5).item() == "0.3, 1, 0.3"
+    assert ds["warm_from"].sel(eta_a=3.0, eta_f=1.0, mu_g=0.5).item() == "3, 0.3, 0.5"
+    assert ds["warm_from"].sel(eta_a=0.3, eta_f=1.0, mu_g=0.3).item() == ""
+    # a warm member starts where its source ended (positions carried, clock reset)
+    assert float(np.asarray(starts[1].time)[0]) > 0.0
+    assert not np.allclose(np.asarray(starts[1].position)[0], np.asarray(column.position))
+    # all members share the common start without warm starts
+    cold = sweep_mod.run_sweep(sw, column=column)
+    assert all(s == "" for s in cold["warm_from"].values.ravel())
+    with pytest.raises(ValueError, match="in-process"):
+        sweep_mod.run_sweep(sw, column=column, warm_start=True, scheduler="tcp://127.0.0.1:1")
+
+
+def test_dask_cluster_of_two_worker_processes_gives_the_in_process_dataset(column, tmp_path):
+    """Batches as tasks on a local Dask cluster (two worker processes on loopback); the merged
+    file equals the in-process one (same batches on one device each: bit-for-bit)."""
+    import xarray as xr
+    from distributed import LocalCluster
+
+    from snowjax.io import read_dataset
+
+    base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
+    sw = SweepSpec((0.3, 3.0), (1.0, 0.3), (0.3,), base=base, batch_size=2)
+    local = sweep_mod.run_sweep(sw, column=column, devices=jax.devices()[:1],
+                                out=tmp_path / "local.nc")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        remote = sweep_mod.run_sweep(sw, column=column, scheduler=cluster.scheduler_address,
+                                     out=tmp_path / "dask.nc")
+    assert remote.attrs["scheduler"] == "dask" and local.attrs["scheduler"] == "in-process"
+    assert all(s == "not-steady" for s in remote["status"].values.ravel())
+    a, b = read_dataset(tmp_path / "local.nc"), read_dataset(tmp_path / "dask.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    assert a["final_bond_count"].std() > 1.0  # four different members, not one copied
+    with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
+        sweep_mod.run_sweep(sw, column=column, scheduler="tcp://127.0.0.1:9")
