@@ -271,3 +271,83 @@ def sweep(
     done = sum(1 for s in status if s != "pending")
     typer.echo(f"sweep: {done}/{len(status)} members done "
                f"({sum(1 for s in status if s.startswith('failed'))} failed); wrote {out}")
+
+
+FIT_QUICK_CONFIG = dict(length=0.96, height=0.8)
+
+
+def fit_settings(quick: bool):
+    """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts between iterations
+    (steady flows), or the quick protocol (0.96 m x 0.8 m column, 2 s from the start + 0.5 s
+    average, cold every iteration: a non-steady flow, for CI, notebooks and demonstrations)."""
+    from inversion.fit import FitSpec
+
+    from .run import RunSpec
+    from .setup import Start
+
+    base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
+    if quick:
+        base = dataclasses.replace(base, config=base.config.replace(**FIT_QUICK_CONFIG))
+        return base, FitSpec(starts=((1.0, 1.0, 0.5), (0.3, 3.0, 0.35)), spinup=2.0,
+                             relax=0.3, average=0.5, max_iter=6, patience=3, curvature_pairs=6)
+    return base, FitSpec(warm_start=True, spinup=60.0, relax=2.0, average=5.0, max_iter=15)
+
+
+@app.command()
+def fit(
+    profile: str = typer.Argument(..., help="profile file (CSV or netCDF, see data/README.md), "
+                                  "or 'front' / 'tail' for the default VdlS #20173032 profiles"),
+    out: Path = typer.Option(..., "--out", help="output netCDF file (resumed if it exists)"),
+    quick: bool = typer.Option(False, "--quick", help="small column, short non-steady runs "
+                               "(minutes; a demonstration, not a physical fit)"),
+    png: Path = typer.Option(None, "--png", help="figure of the fit (default: OUT with .png)"),
+    starts: str = typer.Option(None, "--starts", help="starts 'eta_a,eta_f,mu_g;...' (run "
+                               "together as one batch)"),
+    max_iter: int = typer.Option(None, "--max-iter", help="most optimiser iterations"),
+    pairs: int = typer.Option(None, "--pairs", help="antithetic pairs per start and iteration"),
+    smoothing: float = typer.Option(None, "--smoothing", help="Gaussian smoothing in ln eta / "
+                                    "logit mu_g units"),
+    seed: int = typer.Option(0, "--seed", help="packing seed"),
+    height_mode: str = typer.Option("absolute", "--height-mode", help="absolute | normalised"),
+    devices: int = typer.Option(2, "--cpu-devices", help="split each batch over this many host "
+                                "CPU devices (0: as configured by XLA_FLAGS)"),
+):
+    """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
+    *_std uncertainties and the profile's provenance to OUT, and a PNG of the fit."""
+    import os
+
+    if devices > 0:
+        flag = f"--xla_force_host_platform_device_count={devices}"
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    from inversion.fit import fit as run_fit
+    from inversion.fit import plot_fit
+    from inversion.profiles import DEFAULT_PROFILES, ProfileError, load_default, load_profile
+
+    from .params import ParameterError
+
+    try:
+        prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
+        base, spec = fit_settings(quick)
+        base = dataclasses.replace(base, seed=seed)
+        changes = {"height_mode": height_mode}
+        if starts is not None:
+            changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
+        for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing)):
+            if v is not None:
+                changes[name] = v
+        spec = dataclasses.replace(spec, **changes)
+        if height_mode not in ("absolute", "normalised"):
+            _fail(f"--height-mode must be 'absolute' or 'normalised', got {height_mode!r}")
+        typer.echo(f"fit: profile {prof.name or profile} ({prof.method}); {len(spec.starts)} "
+                   f"starts x {2 * spec.pairs} members per iteration"
+                   + (" [quick: short non-steady runs, not a physical fit]" if quick else ""))
+        ds = run_fit(prof, base, spec, out=out, log=typer.echo)
+    except (ProfileError, ParameterError, ValueError) as e:
+        _fail(str(e))
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; the iterates so far are in {out} (rerun to resume)")
+        raise typer.Exit(130) from None
+    path = plot_fit(ds, png if png is not None else out.with_suffix(".png"))
+    typer.echo("fit: " + ", ".join(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + '_std']):.2g}"
+                                   for k in ("eta_a", "eta_f", "mu_g"))
+               + f"; wrote {out} and {path}")

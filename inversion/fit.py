@@ -1,0 +1,570 @@
+"""Fit (eta_a, eta_f, mu_g) to a measured velocity profile: Gaussian-smoothed misfit, antithetic
+gradient estimates run as one batch, optax in unconstrained coordinates, curvature uncertainty.
+
+Why this estimator (see ``benchmarks/gradient_horizon.py`` for the measurement): the flow is
+chaotic, so ``jax.grad`` through the dynamics matches finite differences only over short horizons
+(~0.1 s) and is noise after ~1 s, while the misfit compares a time-averaged profile. We therefore
+differentiate the *smoothed* objective
+
+    L_s(u) = E_eps[ L(u + s eps) ],   eps ~ N(0, I_3),
+
+whose gradient is an expectation of function values (no backpropagation, so memory is bounded by
+one forward batch): with K antithetic pairs per start,
+
+    g = 1/K sum_k  (L(u + s eps_k) - L(u - s eps_k)) / (2 s)  eps_k.
+
+It is unbiased for grad L_s; its variance is estimated from the K per-pair terms (``grad_std`` =
+their standard deviation / sqrt(K)). The bias with respect to grad L is O(s^2) for a smooth L
+(exactly 0 for a quadratic), and tests/test_fit.py checks both facts on analytic objectives.
+All members of an iteration (starts x 2K) are one :class:`snowjax.sweep.BatchEngine` batch.
+
+Coordinates: u = (ln eta_a, ln eta_f, logit((mu_g - lo) / (hi - lo))), so any u is a valid
+parameter set. Each member starts (warm) from the final state of the same slot at the previous
+iteration: the parameters move by ~s, so a short relaxation (``relax``) replaces the transient;
+the first iteration runs a longer ``spinup`` from the spec's start.
+
+Optimiser: ``optax.chain(clip_by_global_norm(clip), adam(learning_rate))`` applied to each start
+independently (``vmap`` over starts of ``init`` and ``update``). Stopping, per start: the best
+smoothed loss of that start has not improved by more than ``rel_tol`` (relative) for
+``patience`` iterations, or ``max_iter`` is reached. Every iterate is recorded (u, parameters,
+smoothed loss and its standard error, gradient and its standard error) in the result Dataset,
+rewritten atomically after each iteration; an interrupted fit resumes from the file (the optax
+state is stored too; the flow states are not, so the resumed iteration spins up again).
+
+Uncertainty: at the best iterate (lowest smoothed loss over the last ``patience`` iterations of
+any start), a curvature batch evaluates the misfit at u* +- h eps_j (``curvature_pairs`` pairs)
+and at u*; a least-squares quadratic fit gives the Hessian H of chi2 (the mean over the K' data
+points of squared normalised residuals). With chi2 = (1/K') sum r^2 and Gaussian residuals, the
+negative log-likelihood is K'/2 chi2, so cov(u) = (K'/2 H)^-1. Directions with a non-positive
+eigenvalue are reported as unconstrained (infinite standard deviation) and the eigenvectors are
+written out. Physical standard deviations use the delta method (d eta/du = eta, d mu_g / du =
+(hi - lo) s(u)(1 - s(u))). The reported ``*_std`` is the larger of the curvature value and the
+spread of the converged starts (the fits' run-to-run scatter), so noise that the curvature does
+not see is not hidden.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import math
+import time as _time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import xarray as xr
+
+from inversion.misfit import SimulatedProfile, dense_layer, make_misfit
+from inversion.profiles import VelocityProfile
+
+__all__ = ["FitSpec", "to_unconstrained", "to_physical", "antithetic_gradient", "fit",
+           "quadratic_hessian", "PARAMETERS"]
+
+PARAMETERS = ("eta_a", "eta_f", "mu_g")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSpec:
+    """Everything that defines a fit (written into the result file as JSON)."""
+
+    starts: tuple = ((1.0, 1.0, 0.5), (0.3, 3.0, 0.35), (3.0, 0.3, 0.65))
+    smoothing: float = 0.15  # s, in u units (ln eta: 15 %)
+    pairs: int = 2  # antithetic pairs per start and iteration
+    learning_rate: float = 0.15
+    clip: float = 1.0
+    max_iter: int = 15
+    rel_tol: float = 0.02
+    patience: int = 4
+    spinup: float = 5.0  # s, first iteration
+    relax: float = 1.0  # s, after each warm start
+    average: float = 2.0  # s, averaging window of each profile
+    record_interval: float = 0.1  # s
+    curvature_pairs: int = 8
+    curvature_step: float = 0.25  # h, in u units
+    mu_bounds: tuple = (0.05, 1.0)
+    height_mode: str = "absolute"
+    floor_m_s: float = 0.5  # misfit uncertainty floor (inversion.misfit)
+    warm_start: bool = False  # True: continue each slot's flow (steady flows only)
+    seed: int = 0
+
+    def __post_init__(self):
+        starts = tuple(tuple(float(v) for v in s) for s in self.starts)
+        if not starts:
+            raise ValueError("fit: at least one start is needed")
+        lo, hi = (float(v) for v in self.mu_bounds)
+        if not 0.0 <= lo < hi <= 1.0:
+            raise ValueError(f"fit: mu_bounds must satisfy 0 <= lo < hi <= 1, got {self.mu_bounds}")
+        for s in starts:
+            if len(s) != 3:
+                raise ValueError(f"fit: a start is (eta_a, eta_f, mu_g), got {s}")
+            a, f, g = s
+            if not (a > 0 and f > 0 and math.isfinite(a) and math.isfinite(f)):
+                raise ValueError(f"fit: eta_a and eta_f must be in (0, inf), got {s}")
+            if not lo < g < hi:
+                raise ValueError(f"fit: start mu_g {g} must lie strictly inside mu_bounds "
+                                 f"({lo}, {hi})")
+        for name in ("smoothing", "learning_rate", "clip", "relax", "average", "record_interval",
+                     "curvature_step"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"fit: {name} must be > 0, got {getattr(self, name)}")
+        for name in ("pairs", "max_iter", "patience", "curvature_pairs"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
+        if self.spinup < 0:
+            raise ValueError(f"fit: spinup must be >= 0, got {self.spinup}")
+        if self.average < 2 * self.record_interval:
+            raise ValueError("fit: average must span at least two record intervals")
+        object.__setattr__(self, "starts", starts)
+        object.__setattr__(self, "mu_bounds", (lo, hi))
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+# -- coordinates ---------------------------------------------------------------------------
+
+def to_unconstrained(theta, mu_bounds=(0.05, 1.0)):
+    """(eta_a, eta_f, mu_g) [..., 3] -> u [..., 3]."""
+    theta = np.asarray(theta, float)
+    lo, hi = mu_bounds
+    x = (theta[..., 2] - lo) / (hi - lo)
+    return np.stack([np.log(theta[..., 0]), np.log(theta[..., 1]), np.log(x / (1.0 - x))], -1)
+
+
+def to_physical(u, mu_bounds=(0.05, 1.0)):
+    """u [..., 3] -> (eta_a, eta_f, mu_g) [..., 3]."""
+    u = np.asarray(u, float)
+    lo, hi = mu_bounds
+    s = 1.0 / (1.0 + np.exp(-u[..., 2]))
+    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), lo + (hi - lo) * s], -1)
+
+
+def jacobian_diag(u, mu_bounds=(0.05, 1.0)):
+    """d theta / d u [..., 3] (the map is diagonal)."""
+    u = np.asarray(u, float)
+    lo, hi = mu_bounds
+    s = 1.0 / (1.0 + np.exp(-u[..., 2]))
+    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), (hi - lo) * s * (1.0 - s)], -1)
+
+
+# -- estimator -----------------------------------------------------------------------------
+
+def antithetic_gradient(loss_plus, loss_minus, eps, smoothing: float):
+    """Gradient of the smoothed objective from antithetic pairs.
+
+    ``loss_plus``, ``loss_minus``: [..., K] losses at u +- s eps; ``eps``: [..., K, 3].
+    Returns (grad [..., 3], grad_std [..., 3], smoothed loss [...], its standard error [...]).
+    """
+    lp, lm, eps = np.asarray(loss_plus, float), np.asarray(loss_minus, float), np.asarray(eps)
+    k = lp.shape[-1]
+    terms = ((lp - lm) / (2.0 * smoothing))[..., None] * eps  # [..., K, 3]
+    grad = terms.mean(-2)
+    grad_std = (terms.std(-2, ddof=1) / math.sqrt(k)) if k > 1 else np.full_like(grad, np.nan)
+    pair_mean = 0.5 * (lp + lm)
+    loss = pair_mean.mean(-1)
+    loss_std = (pair_mean.std(-1, ddof=1) / math.sqrt(k)) if k > 1 else np.full_like(loss, np.nan)
+    return grad, grad_std, loss, loss_std
+
+
+def quadratic_hessian(d, loss):
+    """Least-squares quadratic L(d) = c + b.d + d.H.d / 2 through samples (d [M, 3], loss [M]).
+
+    Returns (c, b [3], H [3, 3]). Needs M >= 10."""
+    d, loss = np.asarray(d, float), np.asarray(loss, float)
+    n = d.shape[1]
+    iu = np.triu_indices(n)
+    quad = np.stack([d[:, i] * d[:, j] * (0.5 if i == j else 1.0) for i, j in zip(*iu,
+                                                                                strict=True)], 1)
+    a = np.concatenate([np.ones((d.shape[0], 1)), d, quad], 1)
+    if a.shape[0] < a.shape[1]:
+        raise ValueError(f"quadratic fit needs >= {a.shape[1]} samples, got {a.shape[0]}")
+    coef, *_ = np.linalg.lstsq(a, loss, rcond=None)
+    h = np.zeros((n, n))
+    h[iu] = coef[1 + n:]
+    h = h + h.T - np.diag(np.diag(h))
+    return float(coef[0]), coef[1:1 + n], h
+
+
+# -- the simulator side --------------------------------------------------------------------
+
+class Evaluator:
+    """Misfit of batches of members [B, 3] (in u) on one packing, warm-started slot by slot."""
+
+    def __init__(self, profile: VelocityProfile, base, spec: FitSpec, column=None):
+        from snowjax.setup import build_column
+        from snowjax.sweep import BatchEngine
+
+        self.spec, self.base = spec, base
+        if column is None:
+            column = build_column(base.config, base.seed)
+        self.engine = BatchEngine(column, base)
+        self.config = base.config
+        self.misfit = make_misfit(profile, height_mode=spec.height_mode,
+                                  floor_m_s=spec.floor_m_s)
+        self.n_data = int(dense_layer(profile)[1].shape[0])
+        self.chunk = max(1, int(round(spec.record_interval / base.config.dt)))
+
+    def __call__(self, u, states=None, transient: float = 1.0, progress=None):
+        """Losses [B] and profiles of members u [B, 3]; ``states``: batched States to start
+        from (None: the spec's start). Returns (losses, profiles, final states, error codes)."""
+        from snowjax.run import coarse_grain_frames
+
+        eng = self.engine
+        theta = to_physical(u, self.spec.mu_bounds)
+        params = eng.params(theta[:, 0], theta[:, 1], theta[:, 2])
+        b = theta.shape[0]
+        st = eng.init(b) if states is None else states
+        n_tr = int(round(transient / self.spec.record_interval))
+        n_av = max(2, int(round(self.spec.average / self.spec.record_interval)))
+        for k in range(n_tr):
+            st, _ = eng.run_chunk(st, params, self.chunk)
+            if progress is not None:
+                progress(k + 1, n_tr + n_av)
+        frames = []
+        for k in range(n_av):
+            st, _ = eng.run_chunk(st, params, self.chunk)
+            frames.append(eng.snapshots(st, params))
+            if progress is not None:
+                progress(n_tr + k + 1, n_tr + n_av)
+        err = np.asarray(st.error)
+        losses, profiles = np.full(b, np.nan), []
+        for m in range(b):
+            if err[m]:
+                profiles.append(None)
+                continue
+            p = coarse_grain_frames([jax.tree_util.tree_map(lambda x, m=m: x[m], f)
+                                     for f in frames], self.config)
+            sim = SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
+                                   jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
+            losses[m] = float(self.misfit(sim))
+            profiles.append(p)
+        return losses, profiles, st, err
+
+
+# -- the result file -----------------------------------------------------------------------
+
+def _empty(spec: FitSpec, base, profile: VelocityProfile, n_iter: int) -> xr.Dataset:
+    from snowjax import __version__
+    from snowjax.io import spec_to_json
+
+    s = len(spec.starts)
+    dims3 = ("iteration", "start", "parameter")
+    nan3 = np.full((n_iter, s, 3), np.nan)
+    nan2 = np.full((n_iter, s), np.nan)
+    ds = xr.Dataset(
+        {
+            "u": (dims3, nan3.copy(), {"long_name": "unconstrained coordinates (ln eta_a, ln "
+                                                    "eta_f, logit mu_g)"}),
+            "theta": (dims3, nan3.copy(), {"long_name": "parameters (eta_a, eta_f, mu_g)"}),
+            "loss": (("iteration", "start"), nan2.copy(),
+                     {"long_name": "smoothed misfit chi2 (mean of the 2K samples)"}),
+            "loss_std": (("iteration", "start"), nan2.copy(),
+                         {"long_name": "standard error of the smoothed misfit"}),
+            "grad": (dims3, nan3.copy(), {"long_name": "antithetic gradient of the smoothed "
+                                                       "misfit in u"}),
+            "grad_std": (dims3, nan3.copy(), {"long_name": "standard error of grad "
+                                                           "(estimator spread)"}),
+            "failed_members": (("iteration", "start"), np.zeros((n_iter, s), np.int32),
+                               {"long_name": "members of the start with a simulation error"}),
+            "converged": (("iteration", "start"), np.zeros((n_iter, s), np.int8),
+                          {"long_name": "stopping criterion met at this iteration"}),
+            "data_velocity": (("data_height",), np.asarray(profile.velocity),
+                              {"units": "m s-1", "long_name": "measured velocity"}),
+            "data_velocity_std": (("data_height",), np.asarray(profile.velocity_std),
+                                  {"units": "m s-1", "long_name": "measured spread"}),
+        },
+        coords={"iteration": np.arange(n_iter), "start": np.arange(s),
+                "parameter": list(PARAMETERS),
+                "data_height": ("data_height", np.asarray(profile.height), {"units": "m"})},
+    )
+    meta = {f"profile_{k}": str(v) for k, v in profile.metadata().items()}
+    ds.attrs.update({
+        "title": "snowjax fit", "Conventions": "CF-1.10", "snowjax_version": __version__,
+        "history": f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}: "
+                   f"snowjax fit (snowjax {__version__})",
+        "snowjax_fit": spec.to_json(), "snowjax_spec": spec_to_json(base), "status": "running",
+        "completed_iterations": 0, **meta,
+    })
+    return ds
+
+
+def _opt(spec: FitSpec):
+    return optax.chain(optax.clip_by_global_norm(spec.clip), optax.adam(spec.learning_rate))
+
+
+def _save_opt_state(ds: xr.Dataset, state) -> None:
+    leaves = jax.tree_util.tree_leaves(state)
+    for k, leaf in enumerate(leaves):
+        a = np.asarray(leaf)
+        name = f"opt_state_{k}"
+        if name in ds:
+            ds = ds.drop_vars(name)
+        ds[name] = (tuple(f"opt_state_{k}_dim{d}" for d in range(a.ndim)), a)
+    return ds
+
+
+def _load_opt_state(ds: xr.Dataset, template):
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    new = [jnp.asarray(ds[f"opt_state_{k}"].values, dtype=np.asarray(leaf).dtype)
+           for k, leaf in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+
+# -- the fit -------------------------------------------------------------------------------
+
+def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, column=None,
+        progress: bool = False, log: Callable[[str], None] | None = None) -> xr.Dataset:
+    """Fit (eta_a, eta_f, mu_g) of ``base`` (a :class:`snowjax.run.RunSpec`, smooth rule) to
+    ``profile``. With ``out`` the Dataset is rewritten after each iteration and resumed from."""
+    from snowjax.io import read_dataset, write_dataset
+
+    if base.rule != "smooth":
+        raise ValueError("fit: the gradient needs the smooth bond rule (RunSpec.rule='smooth')")
+    out = Path(out) if out is not None else None
+    n_s, k_p = len(spec.starts), int(spec.pairs)
+    lo_hi = spec.mu_bounds
+    opt = _opt(spec)
+    u = jnp.asarray(to_unconstrained(np.array(spec.starts), lo_hi))
+    opt_state = jax.vmap(opt.init)(u)
+    ds, first = None, 0
+    if out is not None and out.exists():
+        ds = read_dataset(out)
+        if ds.attrs.get("snowjax_fit") != spec.to_json():
+            raise ValueError(f"{out} holds a different fit (settings differ); use another --out")
+        first = int(ds.attrs["completed_iterations"])
+        if first:
+            u = jnp.asarray(json.loads(ds.attrs["next_u"]))
+            opt_state = _load_opt_state(ds, opt_state)
+            if ds.attrs["status"] == "complete":
+                return ds
+    if ds is None:
+        ds = _empty(spec, base, profile, spec.max_iter)
+    ev = Evaluator(profile, base, spec, column=column)
+    log = log or (lambda msg: None)
+    rng = np.random.default_rng(spec.seed)
+    eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3))
+    done = ds["converged"].values.max(0).astype(bool) if first else np.zeros(n_s, bool)
+    states = None
+    wall0 = _time.perf_counter()
+    ds.attrs["status"] = "running"
+    try:
+        for it in range(first, spec.max_iter):
+            eps = eps_all[it]
+            un = np.asarray(u)
+            plus = un[:, None, :] + spec.smoothing * eps
+            minus = un[:, None, :] - spec.smoothing * eps
+            members = np.concatenate([plus, minus], 1).reshape(n_s * 2 * k_p, 3)
+            transient = spec.spinup if states is None else spec.relax
+            losses, _, new_states, err = ev(members, states, transient)
+            states = new_states if spec.warm_start else None
+            losses = losses.reshape(n_s, 2, k_p)
+            failed = np.asarray(err).reshape(n_s, 2 * k_p).astype(bool).sum(1)
+            # a failed member voids its pair: both get the start's mean finite loss, so that the
+            # pair adds nothing to the gradient (the estimate then averages fewer pairs)
+            bad = ~np.isfinite(losses).all(1, keepdims=True)  # [S, 1, K]
+            with np.errstate(invalid="ignore"):
+                fill = np.nanmean(np.where(np.isfinite(losses), losses, np.nan), axis=(1, 2),
+                                  keepdims=True) if np.isfinite(losses).any() else 0.0
+            losses = np.where(bad, fill, losses)
+            g, g_std, loss, loss_std = antithetic_gradient(losses[:, 0], losses[:, 1], eps,
+                                                           spec.smoothing)
+            g = np.where(done[:, None], 0.0, g)
+            ds["u"].values[it] = un
+            ds["theta"].values[it] = to_physical(un, lo_hi)
+            ds["loss"].values[it], ds["loss_std"].values[it] = loss, loss_std
+            ds["grad"].values[it], ds["grad_std"].values[it] = g, g_std
+            ds["failed_members"].values[it] = failed
+            # stopping: no relative improvement of the best loss by rel_tol within patience
+            hist = ds["loss"].values[: it + 1]
+            for s in range(n_s):
+                if done[s] or it + 1 <= spec.patience:
+                    continue
+                best_before = np.nanmin(hist[: it + 1 - spec.patience, s])
+                recent = np.nanmin(hist[it + 1 - spec.patience:, s])
+                if not recent < best_before * (1.0 - spec.rel_tol):
+                    done[s] = True
+            ds["converged"].values[it] = done
+            updates, opt_state = jax.vmap(opt.update)(jnp.asarray(g), opt_state, u)
+            u = jnp.where(jnp.asarray(done)[:, None], u, optax.apply_updates(u, updates))
+            ds.attrs["completed_iterations"] = it + 1
+            ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
+                _time.perf_counter() - wall0)
+            wall0 = _time.perf_counter()
+            ds = _save_opt_state(ds, opt_state)
+            # the next iterate, for resuming
+            ds.attrs["next_u"] = json.dumps(np.asarray(u).tolist())
+            if out is not None:
+                write_dataset(ds, out)
+            th = to_physical(un, lo_hi)
+            log(f"iteration {it + 1}/{spec.max_iter}: " + "; ".join(
+                f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.3f} at eta_a {th[s, 0]:.3g} "
+                f"eta_f {th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
+                for s in range(n_s)))
+            if done.all():
+                break
+        ds = _finish(ds, ev, spec, states, log)
+        ds.attrs["status"] = "complete"
+    except KeyboardInterrupt:
+        ds.attrs["status"] = "interrupted"
+        if out is not None:
+            write_dataset(ds, out)
+        raise
+    if out is not None:
+        write_dataset(ds, out)
+    return ds
+
+
+def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dataset:
+    """Best iterate, curvature batch, uncertainties, fitted profile."""
+    n = int(ds.attrs["completed_iterations"])
+    loss = ds["loss"].values[:n]
+    window = loss[max(0, n - spec.patience):]
+    s_best = int(np.nanargmin(np.nanmean(window, 0)))
+    it_best = int(np.nanargmin(loss[:, s_best]))
+    u_best = ds["u"].values[it_best, s_best]
+    lo_hi = spec.mu_bounds
+    rng = np.random.default_rng(spec.seed + 1)
+    c = int(spec.curvature_pairs)
+    eps = rng.standard_normal((c, 3))
+    d = np.concatenate([np.zeros((1, 3)), spec.curvature_step * eps,
+                        -spec.curvature_step * eps])
+    members = u_best[None, :] + d
+    # warm start the curvature batch from the best start's slots (states of that start)
+    st = None
+    if states is not None:
+        per = 2 * spec.pairs
+        slots = [s_best * per + (k % per) for k in range(members.shape[0])]
+        st = jax.tree_util.tree_map(lambda x: x[np.asarray(slots)], states)
+    losses, profiles, _, err = ev(members, st, spec.relax if st is not None else spec.spinup)
+    ok = np.isfinite(losses)
+    _, b, h = quadratic_hessian(d[ok], losses[ok])
+    fisher = 0.5 * ev.n_data * h
+    w, v = np.linalg.eigh(fisher)
+    with np.errstate(divide="ignore"):
+        inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), np.inf)
+    var_u = np.einsum("ik,k,ik->i", v, inv_w, v)  # diag of V diag(1/w) V^T
+    jac = jacobian_diag(u_best, lo_hi)
+    theta_best = to_physical(u_best, lo_hi)
+    curv_std = np.sqrt(var_u) * jac
+    final_u = ds["u"].values[n - 1]
+    spread = np.std(to_physical(final_u, lo_hi), axis=0, ddof=1) if final_u.shape[0] > 1 \
+        else np.full(3, np.nan)
+    std = np.fmax(curv_std, spread)
+    ds = ds.assign({
+        "hessian": (("parameter", "parameter_"), h,
+                    {"long_name": "Hessian of chi2 in u (quadratic fit of the curvature batch)"}),
+        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K'/2 H; <= 0: "
+                                                          "unconstrained direction"}),
+        "fisher_eigenvectors": (("parameter", "mode"), v, {"long_name": "eigenvectors (columns) "
+                                                                        "in u"}),
+        "curvature_loss": (("curvature_member",), losses,
+                           {"long_name": "chi2 at u* + d (member 0: u*)"}),
+        "curvature_offset": (("curvature_member", "parameter"), d),
+    })
+    ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
+    for k, name in enumerate(PARAMETERS):
+        ds[name] = ((), float(theta_best[k]), {"long_name": f"best {name}"})
+        ds[f"{name}_std"] = ((), float(std[k]), {"long_name": f"uncertainty of {name}: max of "
+                                                              "curvature and start spread"})
+        ds[f"{name}_curvature_std"] = ((), float(curv_std[k]))
+        ds[f"{name}_start_spread"] = ((), float(spread[k]))
+        ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
+                                             if np.isfinite(spread[k]) else 0.0)))
+    ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
+    try:
+        import resource
+
+        ds.attrs["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except ImportError:  # pragma: no cover (not on Windows)
+        pass
+    ds.attrs["unconstrained_directions"] = int(np.sum(w <= 0))
+    p = profiles[0]
+    if p is not None:
+        ds = ds.assign_coords(fit_height=("fit_height", p.height, {"units": "m"}))
+        ds["fit_velocity"] = (("fit_height",), p.velocity, {"units": "m s-1"})
+        ds["fit_velocity_std"] = (("fit_height",), p.velocity_std, {"units": "m s-1"})
+        ds["fit_flow_height"] = ((), p.flow_height, {"units": "m"})
+        ds["fit_loss"] = ((), float(losses[0]), {"long_name": "chi2 at the best parameters"})
+    log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
+                             for k, nm in enumerate(PARAMETERS)) +
+        f" (chi2 {losses[0]:.3f}; {int(np.sum(w <= 0))} unconstrained direction(s))")
+    return ds
+
+
+def plot_fit(ds: xr.Dataset, path) -> Path:
+    """PNG of the fitted profile over the data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.5))
+    y = ds["data_height"].values
+    ax[0].errorbar(ds["data_velocity"].values, y, xerr=ds["data_velocity_std"].values, fmt="o",
+                   color="k", ms=4, label=f"data: {ds.attrs.get('profile_name', '')} "
+                   f"({ds.attrs.get('profile_method', '')[:40]})")
+    if "fit_velocity" in ds:
+        yf = ds["fit_height"].values
+        ok = yf <= float(ds["fit_flow_height"]) + 1e-9
+        u, s = ds["fit_velocity"].values[ok], ds["fit_velocity_std"].values[ok]
+        ax[0].plot(u, yf[ok], "C0-", label="fit: " + ", ".join(
+            f"{k} {float(ds[k]):.3g}+-{float(ds[k + '_std']):.2g}" for k in PARAMETERS))
+        ax[0].fill_betweenx(yf[ok], u - s, u + s, color="C0", alpha=0.2)
+    ax[0].set_xlabel("velocity [m/s]")
+    ax[0].set_ylabel("height above ground [m]")
+    ax[0].legend(fontsize=7, loc="upper left")
+    n = int(ds.attrs["completed_iterations"])
+    for s in ds["start"].values:
+        ax[1].errorbar(np.arange(n), ds["loss"].values[:n, s], yerr=ds["loss_std"].values[:n, s],
+                       marker=".", label=f"start {s}")
+    ax[1].set_xlabel("iteration")
+    ax[1].set_ylabel("smoothed chi2")
+    ax[1].set_yscale("log")
+    ax[1].legend(fontsize=8)
+    fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')})", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def synthetic_profile(base, theta: Sequence[float], spec: FitSpec, column=None,
+                      rule: str = "exact", spread_floor: float = 0.05) -> VelocityProfile:
+    """A twin-experiment profile: the simulator (``rule``, default exact) at known parameters,
+    run with the fit's protocol (spinup, then the averaging window), sampled at 0.125 m."""
+    from snowjax.run import coarse_grain_frames
+    from snowjax.setup import build_column
+    from snowjax.sweep import BatchEngine
+
+    b = dataclasses.replace(base, rule=rule)
+    if column is None:
+        column = build_column(b.config, b.seed)
+    eng = BatchEngine(column, b)
+    params = eng.params([theta[0]], [theta[1]], [theta[2]])
+    st = eng.init(1)
+    chunk = max(1, int(round(spec.record_interval / b.config.dt)))
+    for _ in range(int(round(spec.spinup / spec.record_interval))):
+        st, _ = eng.run_chunk(st, params, chunk)
+    frames = []
+    for _ in range(max(2, int(round(spec.average / spec.record_interval)))):
+        st, _ = eng.run_chunk(st, params, chunk)
+        frames.append(jax.tree_util.tree_map(lambda x: x[0], eng.snapshots(st, params)))
+    if int(np.asarray(st.error)[0]):
+        raise RuntimeError("synthetic profile: the simulation failed")
+    p = coarse_grain_frames(frames, b.config)
+    top = 0.125 * math.floor(0.9 * p.flow_height / 0.125)
+    y = np.arange(0.125, top + 1e-9, 0.125)
+    u = np.interp(y, p.height, p.velocity)
+    s = np.fmax(np.interp(y, p.height, p.velocity_std), spread_floor)
+    return VelocityProfile(
+        y, u, s, source=f"snowjax twin experiment ({rule} rule) at eta_a={theta[0]}, "
+        f"eta_f={theta[1]}, mu_g={theta[2]}", method="synthetic, simulated",
+        name="twin", licence="generated by snowjax", dense_height_m=float(y[-1]),
+        window=(spec.spinup, spec.spinup + spec.average))

@@ -1,0 +1,107 @@
+"""Writes the three inversion notebooks (run: python notebooks/make_notebooks.py).
+
+Each notebook reads SNOWJAX_NOTEBOOK_QUICK=1 (set by tests/test_notebooks.py) to shrink its runs
+to seconds; without it the fits use `snowjax fit --quick` settings (minutes) and say how to run
+the full-size version."""
+
+from pathlib import Path
+
+import nbformat as nbf
+
+HERE = Path(__file__).parent
+
+SETUP = """\
+import dataclasses, os
+import numpy as np
+import matplotlib.pyplot as plt
+from IPython.display import Image, display
+
+from inversion.profiles import load_default
+from inversion.fit import fit, plot_fit
+from snowjax.cli import fit_settings
+
+TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"  # tests: seconds, not minutes
+base, spec = fit_settings(quick=True)  # fit_settings(quick=False): full size (hours on 2 cores)
+if TEST:
+    spec = dataclasses.replace(spec, max_iter=2, pairs=1, curvature_pairs=5, spinup=0.5,
+                               average=0.3)
+"""
+
+
+def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
+    nb = nbf.v4.new_notebook()
+    nb.cells = [
+        nbf.v4.new_markdown_cell(
+            f"# Fitting the Vallee de la Sionne {which} profile (avalanche #20173032)\n\n"
+            "Fits (eta_a, eta_f, mu_g) with `inversion.fit.fit`: Gaussian-smoothed misfit, "
+            "antithetic gradients run as one batch, Adam in unconstrained coordinates, and "
+            "curvature uncertainties (see the module docstring).\n\n"
+            "**The default profile is reconstructed from the paper's text, not measured** (its "
+            "`method` field says so, and so does every result derived from it). Replace it "
+            "with a digitised profile: `python -m inversion.profiles import my.csv ...` "
+            "(data/README.md).\n\n"
+            f"The paper's choice for this profile: {paper}."),
+        nbf.v4.new_code_cell(SETUP),
+        nbf.v4.new_code_cell(
+            f'profile = load_default("{which}")\n'
+            'print(profile.method)\nprint(profile.source)\n'
+            'plt.errorbar(profile.velocity, profile.height, xerr=profile.velocity_std, fmt="o")\n'
+            'plt.xlabel("velocity [m/s]"); plt.ylabel("height [m]"); plt.title(profile.name)\n'
+            'plt.show()'),
+        nbf.v4.new_markdown_cell(
+            "The quick settings run short, non-steady flows on a 0.96 m x 0.8 m column, so the "
+            "fitted numbers demonstrate the method and its diagnostics; they are not a physical "
+            "fit of the field data."),
+        nbf.v4.new_code_cell(
+            f'ds = fit(profile, base, spec, out="fit_{which}.nc", log=print)\n'
+            'for k in ("eta_a", "eta_f", "mu_g"):\n'
+            '    print(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + \'_std\']):.2g}")'),
+        nbf.v4.new_markdown_cell(
+            "Directions the data do not constrain: eigenvectors (in ln eta_a, ln eta_f, "
+            "logit mu_g) of the Fisher matrix with small or non-positive eigenvalues."),
+        nbf.v4.new_code_cell(
+            'print(ds["fisher_eigenvalues"].values)\n'
+            'print(ds["fisher_eigenvectors"].to_pandas())\n'
+            f'display(Image(filename=str(plot_fit(ds, "fit_{which}.png"))))'),
+    ]
+    return nb
+
+
+def sweep_notebook() -> nbf.NotebookNode:
+    nb = nbf.v4.new_notebook()
+    nb.cells = [
+        nbf.v4.new_markdown_cell(
+            "# A batched (eta_a, eta_f) sweep and its regime map\n\n"
+            "One compiled `vmap` program per batch (`snowjax.sweep`), profiles per member, "
+            "regimes by the documented criterion of `snowjax.regimes` (the paper's Fig 4). "
+            "The full Fig 4 grid: `snowjax sweep --eta-a 0.1,0.3,1,3,10 --eta-f 0.1,0.3,1,3,10 "
+            "--mu-g 0.5 --out fig4.nc` (see docs/RESULTS.md)."),
+        nbf.v4.new_code_cell(
+            "import dataclasses, os\n"
+            "from IPython.display import Image, display\n"
+            "from snowjax.cli import quick_spec\n"
+            "from snowjax.run import RunSpec\n"
+            "from snowjax.setup import Start\n"
+            "from snowjax.sweep import SweepSpec, run_sweep\n"
+            "from snowjax.regimes import regime_map, plot_sweep\n"
+            'TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"\n'
+            'base = quick_spec(RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0)))\n'
+            "if TEST:\n"
+            "    base = dataclasses.replace(base, t_min=0.2, t_max=0.2, steady_window=0.2,\n"
+            "                               record_duration=0.2)\n"
+            "sw = SweepSpec((0.1, 10.0), (0.1, 10.0), (0.5,), base=base, batch_size=4)\n"
+            'ds = run_sweep(sw, out="sweep_demo.nc", progress=True)\n'
+            'print(ds["status"].values.ravel())'),
+        nbf.v4.new_code_cell(
+            "print(regime_map(ds).sel(mu_g=0.5).to_pandas())\n"
+            'display(Image(filename=str(plot_sweep(ds, "sweep_demo.png"))))'),
+    ]
+    return nb
+
+
+if __name__ == "__main__":
+    nbf.write(fit_notebook("front", "scenario 1, (eta_a, eta_f, mu_g) = (0.1, 10, 0.5): a fast "
+                           "sheared flow"), HERE / "fit_front.ipynb")
+    nbf.write(fit_notebook("tail", "scenario 7, (eta_a, eta_f, mu_g) = (10, 0.1, 0.35) from V_ini = 10 m/s: a slow plug"),
+              HERE / "fit_tail.ipynb")
+    nbf.write(sweep_notebook(), HERE / "sweep.ipynb")

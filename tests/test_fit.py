@@ -1,0 +1,157 @@
+"""The inversion: the smoothed-gradient estimator on analytic objectives, coordinates, the
+curvature fit, settings validation, the result file with resume, and the twin experiment."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from inversion.fit import (
+    FitSpec,
+    antithetic_gradient,
+    fit,
+    jacobian_diag,
+    quadratic_hessian,
+    synthetic_profile,
+    to_physical,
+    to_unconstrained,
+)
+
+
+def _estimate(fun, u, smoothing, pairs, rng):
+    eps = rng.standard_normal((pairs, u.size))
+    lp = np.array([fun(u + smoothing * e) for e in eps])
+    lm = np.array([fun(u - smoothing * e) for e in eps])
+    return antithetic_gradient(lp, lm, eps, smoothing)
+
+
+def test_estimator_is_exact_in_expectation_for_a_quadratic_and_its_std_is_honest():
+    """For L = u.A.u / 2 + b.u the smoothed gradient equals the gradient A u + b (no bias);
+    the estimator's reported standard error matches the scatter of repeated estimates."""
+    a = np.array([[3.0, 0.5, 0.0], [0.5, 1.0, 0.2], [0.0, 0.2, 0.1]])
+    b = np.array([0.3, -1.0, 2.0])
+    u = np.array([0.4, -0.2, 1.0])
+    fun = lambda x: 0.5 * x @ a @ x + b @ x  # noqa: E731
+    rng = np.random.default_rng(0)
+    reps = [_estimate(fun, u, 0.3, 8, rng) for _ in range(400)]
+    g = np.array([r[0] for r in reps])
+    std = np.array([r[1] for r in reps])
+    exact = a @ u + b
+    # unbiased: the mean of 400 estimates is within 4 standard errors of the exact gradient
+    np.testing.assert_array_less(np.abs(g.mean(0) - exact), 4 * g.std(0) / math.sqrt(400))
+    # the reported per-estimate std agrees with the observed scatter within 15 %
+    np.testing.assert_allclose(np.sqrt(np.mean(std**2, 0)), g.std(0), rtol=0.15)
+    # the smoothed loss of a quadratic is L(u) + s^2 tr(A) / 2
+    loss = np.mean([r[2] for r in reps])
+    assert abs(loss - (fun(u) + 0.5 * 0.09 * np.trace(a))) < 0.05
+
+
+def test_estimator_converges_to_the_smoothed_gradient_of_a_non_smooth_objective():
+    """L = cos(u_0) + |u_1| (kinked): grad L_s = (-sin(u_0) e^{-s^2/2}, 2 Phi(u_1 / s) - 1); the
+    estimate agrees, and finite differences of L_s itself (closed form) give the same."""
+    s = 0.4
+    u = np.array([0.7, 0.1])
+    fun = lambda x: math.cos(x[0]) + abs(x[1])  # noqa: E731
+    rng = np.random.default_rng(1)
+    g, g_std, _, _ = _estimate(fun, u, s, 20000, rng)
+    phi = 0.5 * (1 + math.erf(u[1] / s / math.sqrt(2)))
+    exact = np.array([-math.sin(u[0]) * math.exp(-s * s / 2), 2 * phi - 1])
+
+    def smoothed(x):  # E|x + s e| = s sqrt(2/pi) e^{-x^2/2s^2} + x (1 - 2 Phi(-x/s))
+        p = 0.5 * (1 + math.erf(-x[1] / s / math.sqrt(2)))
+        return (math.cos(x[0]) * math.exp(-s * s / 2) + s * math.sqrt(2 / math.pi)
+                * math.exp(-x[1] ** 2 / (2 * s * s)) + x[1] * (1 - 2 * p))
+
+    h = 1e-5
+    fd = np.array([(smoothed(u + h * e) - smoothed(u - h * e)) / (2 * h) for e in np.eye(2)])
+    np.testing.assert_allclose(fd, exact, atol=1e-8)
+    np.testing.assert_array_less(np.abs(g - exact), 4 * g_std)
+    # and it is not the raw gradient at the kink scale: sign(u_1) = 1 differs from 0.197
+    assert abs(exact[1] - 1.0) > 0.5
+
+
+def test_coordinates_round_trip_and_jacobian():
+    theta = np.array([[0.1, 10.0, 0.3], [3.0, 0.3, 0.95]])
+    u = to_unconstrained(theta)
+    np.testing.assert_allclose(to_physical(u), theta, rtol=1e-12)
+    h = 1e-6
+    fd = (to_physical(u + h) - to_physical(u - h)) / (2 * h)
+    np.testing.assert_allclose(jacobian_diag(u), fd, rtol=1e-6)
+    lo, hi = (0.05, 1.0)
+    assert np.all(to_physical(np.array([[0, 0, -40.0], [0, 0, 40.0]]))[:, 2] >= lo)
+    assert np.all(to_physical(np.array([[0, 0, 40.0]]))[:, 2] <= hi)
+
+
+def test_quadratic_fit_recovers_a_known_hessian():
+    rng = np.random.default_rng(2)
+    h = np.array([[2.0, 0.3, 0.0], [0.3, 0.5, 0.1], [0.0, 0.1, 0.05]])
+    d = rng.standard_normal((17, 3)) * 0.3
+    loss = 1.0 + d @ np.array([0.1, 0.2, -0.3]) + 0.5 * np.einsum("mi,ij,mj->m", d, h, d)
+    c, b, hh = quadratic_hessian(d, loss)
+    np.testing.assert_allclose(hh, h, atol=1e-10)
+    np.testing.assert_allclose(b, [0.1, 0.2, -0.3], atol=1e-10)
+    with pytest.raises(ValueError, match="needs >= 10 samples"):
+        quadratic_hessian(d[:5], loss[:5])
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(starts=()), "at least one start"),
+    (dict(starts=((0.0, 1.0, 0.5),)), "eta_a and eta_f must be in"),
+    (dict(starts=((1.0, 1.0, 1.5),)), "strictly inside mu_bounds"),
+    (dict(smoothing=0.0), "smoothing must be > 0"),
+    (dict(pairs=0), "pairs must be >= 1"),
+    (dict(mu_bounds=(0.5, 0.2)), "mu_bounds"),
+])
+def test_fit_spec_rejects_bad_settings(bad, match):
+    with pytest.raises(ValueError, match=match):
+        FitSpec(**bad)
+
+
+# -- the twin experiment ------------------------------------------------------------------
+
+TRUTH = (1.0, 1.0, 0.25)
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory):
+    from snowjax.cli import fit_settings
+    from snowjax.setup import build_column
+
+    base, spec = fit_settings(quick=True)
+    base = dataclasses.replace(base, config=base.config.replace(dtype="float32"))
+    spec = dataclasses.replace(spec, starts=((0.5, 2.0, 0.55), (2.0, 0.5, 0.4)), floor_m_s=0.1,
+                               max_iter=8, patience=3)
+    column = build_column(base.config, base.seed)
+    profile = synthetic_profile(base, TRUTH, spec, column=column)
+    out = tmp_path_factory.mktemp("twin") / "fit.nc"
+    ds = fit(profile, base, spec, out=out, column=column)
+    return ds, profile, spec, base, column, out
+
+
+def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin):
+    ds, profile, *_ = twin
+    assert ds.attrs["status"] == "complete"
+    for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
+        est, std = float(ds[name]), float(ds[f"{name}_std"])
+        if name == "mu_g":  # the ground friction is what a short flow's slip constrains
+            assert std < 0.2, f"mu_g should be constrained, got std {std}"
+        assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
+    # the fit improved on its starts and the profile provenance is carried into the file
+    n = int(ds.attrs["completed_iterations"])
+    assert float(np.nanmin(ds["loss"].values[:n])) < float(np.nanmax(ds["loss"].values[0]))
+    assert "twin experiment" in ds.attrs["profile_source"]
+    assert np.all(np.isfinite(ds["fit_velocity"].values[ds["fit_height"].values <= 0.5]))
+
+
+def test_fit_file_is_resumable_and_refuses_other_settings(twin):
+    ds, profile, spec, base, column, out = twin
+    from snowjax.io import read_dataset
+
+    again = fit(profile, base, spec, out=out, column=column)  # complete: returned as is
+    assert float(again["mu_g"]) == float(ds["mu_g"])
+    on_disk = read_dataset(out)
+    n = int(on_disk.attrs["completed_iterations"])
+    assert np.all(np.isfinite(on_disk["loss"].values[:n]))
+    with pytest.raises(ValueError, match="different fit"):
+        fit(profile, base, dataclasses.replace(spec, seed=5), out=out, column=column)

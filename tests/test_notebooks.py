@@ -1,0 +1,26 @@
+"""The inversion notebooks execute headless (quick mode, SNOWJAX_NOTEBOOK_QUICK=1) and show
+figures."""
+
+import os
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).parent.parent / "notebooks"
+
+
+@pytest.mark.parametrize("name", ["fit_front.ipynb", "fit_tail.ipynb", "sweep.ipynb"])
+def test_notebook_executes_and_shows_a_figure(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("SNOWJAX_NOTEBOOK_QUICK", "1")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3",
+                   resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs)
+    produced = {p.suffix for p in tmp_path.iterdir()}
+    assert ".nc" in produced and ".png" in produced
+    assert os.environ["SNOWJAX_NOTEBOOK_QUICK"] == "1"
