@@ -90,6 +90,7 @@ class FitSpec:
     height_mode: str = "absolute"
     floor_m_s: float = 0.5  # misfit uncertainty floor (inversion.misfit)
     warm_start: bool = False  # True: continue each slot's flow (steady flows only)
+    free: tuple = PARAMETERS  # parameters to fit; the others stay at their start values
     seed: int = 0
 
     def __post_init__(self):
@@ -119,8 +120,18 @@ class FitSpec:
             raise ValueError(f"fit: spinup must be >= 0, got {self.spinup}")
         if self.average < 2 * self.record_interval:
             raise ValueError("fit: average must span at least two record intervals")
+        free = tuple(str(p) for p in self.free)
+        if not free or any(p not in PARAMETERS for p in free) or len(set(free)) != len(free):
+            raise ValueError(f"fit: free must be distinct names among {PARAMETERS}, got "
+                             f"{self.free!r}")
+        object.__setattr__(self, "free", tuple(p for p in PARAMETERS if p in free))
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "mu_bounds", (lo, hi))
+
+    @property
+    def mask(self) -> np.ndarray:
+        """[3] 1.0 for the free parameters, 0.0 for the fixed ones."""
+        return np.array([1.0 if p in self.free else 0.0 for p in PARAMETERS])
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -347,7 +358,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ev = Evaluator(profile, base, spec, column=column)
     log = log or (lambda msg: None)
     rng = np.random.default_rng(spec.seed)
-    eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3))
+    eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3)) * spec.mask  # fixed: no noise
     done = ds["converged"].values.max(0).astype(bool) if first else np.zeros(n_s, bool)
     states = None
     wall0 = _time.perf_counter()
@@ -430,7 +441,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
     lo_hi = spec.mu_bounds
     rng = np.random.default_rng(spec.seed + 1)
     c = int(spec.curvature_pairs)
-    eps = rng.standard_normal((c, 3))
+    eps = rng.standard_normal((c, 3)) * spec.mask
     d = np.concatenate([np.zeros((1, 3)), spec.curvature_step * eps,
                         -spec.curvature_step * eps])
     members = u_best[None, :] + d
@@ -442,12 +453,19 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         st = jax.tree_util.tree_map(lambda x: x[np.asarray(slots)], states)
     losses, profiles, _, err = ev(members, st, spec.relax if st is not None else spec.spinup)
     ok = np.isfinite(losses)
-    _, b, h = quadratic_hessian(d[ok], losses[ok])
-    fisher = 0.5 * ev.n_data * h
-    w, v = np.linalg.eigh(fisher)
+    fr = np.flatnonzero(spec.mask)  # the curvature of the free block only
+    _, _, h_free = quadratic_hessian(d[ok][:, fr], losses[ok])
+    h = np.zeros((3, 3))
+    h[np.ix_(fr, fr)] = h_free
+    w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
     with np.errstate(divide="ignore"):
-        inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), np.inf)
-    var_u = np.einsum("ik,k,ik->i", v, inv_w, v)  # diag of V diag(1/w) V^T
+        inv_w = np.where(w_f > 0, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
+    var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit
+    var_u[fr] = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
+    w = np.full(3, np.nan)
+    v = np.zeros((3, 3))
+    w[: fr.size] = w_f
+    v[np.ix_(fr, np.arange(fr.size))] = v_f
     jac = jacobian_diag(u_best, lo_hi)
     theta_best = to_physical(u_best, lo_hi)
     curv_std = np.sqrt(var_u) * jac
@@ -458,7 +476,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
     ds = ds.assign({
         "hessian": (("parameter", "parameter_"), h,
                     {"long_name": "Hessian of chi2 in u (quadratic fit of the curvature batch)"}),
-        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K'/2 H; <= 0: "
+        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K'/2 H over the free "
+                                                          "parameters (NaN: unused mode); <= 0: "
                                                           "unconstrained direction"}),
         "fisher_eigenvectors": (("parameter", "mode"), v, {"long_name": "eigenvectors (columns) "
                                                                         "in u"}),
@@ -482,7 +501,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         ds.attrs["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     except ImportError:  # pragma: no cover (not on Windows)
         pass
-    ds.attrs["unconstrained_directions"] = int(np.sum(w <= 0))
+    ds.attrs["unconstrained_directions"] = int(np.sum(w_f <= 0))
+    ds.attrs["free_parameters"] = ",".join(spec.free)
     p = profiles[0]
     if p is not None:
         ds = ds.assign_coords(fit_height=("fit_height", p.height, {"units": "m"}))
@@ -492,7 +512,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         ds["fit_loss"] = ((), float(losses[0]), {"long_name": "chi2 at the best parameters"})
     log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
                              for k, nm in enumerate(PARAMETERS)) +
-        f" (chi2 {losses[0]:.3f}; {int(np.sum(w <= 0))} unconstrained direction(s))")
+        f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
     return ds
 
 
@@ -506,8 +526,7 @@ def plot_fit(ds: xr.Dataset, path) -> Path:
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.5))
     y = ds["data_height"].values
     ax[0].errorbar(ds["data_velocity"].values, y, xerr=ds["data_velocity_std"].values, fmt="o",
-                   color="k", ms=4, label=f"data: {ds.attrs.get('profile_name', '')} "
-                   f"({ds.attrs.get('profile_method', '')[:40]})")
+                   color="k", ms=4, label=f"data: {ds.attrs.get('profile_name', '')}")
     if "fit_velocity" in ds:
         yf = ds["fit_height"].values
         ok = yf <= float(ds["fit_flow_height"]) + 1e-9
@@ -526,7 +545,8 @@ def plot_fit(ds: xr.Dataset, path) -> Path:
     ax[1].set_ylabel("smoothed chi2")
     ax[1].set_yscale("log")
     ax[1].legend(fontsize=8)
-    fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')})", fontsize=10)
+    fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')}); data: "
+                 f"{ds.attrs.get('profile_method', '')}", fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

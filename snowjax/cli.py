@@ -120,10 +120,14 @@ def run(
 
 @app.command()
 def plot(
-    result: Path = typer.Argument(..., help="a result netCDF file from `snowjax run`"),
+    result: Path = typer.Argument(..., help="a result netCDF file from `snowjax run`, "
+                                  "`snowjax sweep` or `snowjax fit`"),
     out: Path = typer.Option(None, "--out", help="PNG path (default: next to the result)"),
+    compare: Path = typer.Option(None, "--compare", help="sweeps: a second sweep file (e.g. the "
+                                 "exact rule at some members) drawn dashed"),
 ):
-    """Velocity, pressure and bond profiles of a result next to the paper's reported values."""
+    """Figures of a result: profiles next to the paper's values (run), the Fig 4-like grid and
+    regime map (sweep), or the fitted profile over the data (fit)."""
     from .io import read_dataset
     from .plot import plot_result
     from .scenarios import SCENARIOS
@@ -131,12 +135,23 @@ def plot(
     if not result.exists():
         _fail(f"no such result file: {result}")
     ds = read_dataset(result)
+    out = out or result.with_suffix(".png")
+    if "eta_a" in ds.dims:
+        from .regimes import plot_sweep
+
+        other = read_dataset(compare) if compare is not None else None
+        typer.echo(f"wrote {plot_sweep(ds, out, compare=other)}")
+        return
+    if "snowjax_fit" in ds.attrs:
+        from inversion.fit import plot_fit
+
+        typer.echo(f"wrote {plot_fit(ds, out)}")
+        return
     paper = None
     title = ds.attrs.get("title", "")
     for sc in SCENARIOS.values():
         if f"scenario {sc.number}" in title:
             paper = sc.paper
-    out = out or result.with_suffix(".png")
     plot_result(ds, out, paper=paper)
     typer.echo(f"wrote {out}")
 

@@ -71,6 +71,8 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
     fig = plt.figure(figsize=(3.0 * len(ef) + 3.5, 2.4 * len(ea)))
     gs = fig.add_gridspec(len(ea), len(ef) + 2, width_ratios=[1] * len(ef) + [0.15, 1.6])
     y = one["height"].values
+    vmax = float(np.nanmax(np.abs(one["velocity"].values))) if np.isfinite(
+        one["velocity"].values).any() else 1.0
     for i, a in enumerate(ea[::-1]):
         for j, f in enumerate(ef):
             ax = fig.add_subplot(gs[i, j])
@@ -89,6 +91,7 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
                     rc = regime(y, c["velocity"].values, hc)
                     ax.plot(c["velocity"].values[okc], y[okc], "k--", lw=1.0,
                             label=f"exact: {rc}")
+            ax.set_xlim(-0.05 * vmax, 1.05 * vmax)  # one scale for the grid, as in Fig 4
             ax.set_title(f"eta_a={a:g}, eta_f={f:g}", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.legend(fontsize=6, loc="upper left")

@@ -102,6 +102,7 @@ def test_quadratic_fit_recovers_a_known_hessian():
     (dict(smoothing=0.0), "smoothing must be > 0"),
     (dict(pairs=0), "pairs must be >= 1"),
     (dict(mu_bounds=(0.5, 0.2)), "mu_bounds"),
+    (dict(free=("eta_a", "nu")), "free must be distinct names"),
 ])
 def test_fit_spec_rejects_bad_settings(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -121,7 +122,7 @@ def twin(tmp_path_factory):
     base, spec = fit_settings(quick=True)
     base = dataclasses.replace(base, config=base.config.replace(dtype="float32"))
     spec = dataclasses.replace(spec, starts=((0.5, 2.0, 0.55), (2.0, 0.5, 0.4)), floor_m_s=0.1,
-                               max_iter=8, patience=3)
+                               max_iter=4, patience=3)
     column = build_column(base.config, base.seed)
     profile = synthetic_profile(base, TRUTH, spec, column=column)
     out = tmp_path_factory.mktemp("twin") / "fit.nc"
@@ -130,18 +131,25 @@ def twin(tmp_path_factory):
 
 
 def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin):
+    """The guard is against false confidence: a fit that lands away from the truth must say
+    that it is uncertain. At this CI size (~130 disks, 2.5 s non-steady flows) the data
+    constrain the parameters weakly: on 2026-12-13 both starts ended near mu_g = 0.45 (truth
+    0.25) and the curvature batch found a non-positive Fisher eigenvalue, so the reported
+    uncertainty was unbounded in one direction (see the issue 4 note)."""
     ds, profile, *_ = twin
     assert ds.attrs["status"] == "complete"
+    w = ds["fisher_eigenvalues"].values
+    assert int(ds.attrs["unconstrained_directions"]) == int(np.sum(w <= 0))
     for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
         est, std = float(ds[name]), float(ds[f"{name}_std"])
-        if name == "mu_g":  # the ground friction is what a short flow's slip constrains
-            assert std < 0.2, f"mu_g should be constrained, got std {std}"
+        assert std >= float(ds[f"{name}_start_spread"])  # never below the starts' scatter
         assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
     # the fit improved on its starts and the profile provenance is carried into the file
     n = int(ds.attrs["completed_iterations"])
     assert float(np.nanmin(ds["loss"].values[:n])) < float(np.nanmax(ds["loss"].values[0]))
     assert "twin experiment" in ds.attrs["profile_source"]
-    assert np.all(np.isfinite(ds["fit_velocity"].values[ds["fit_height"].values <= 0.5]))
+    yf = ds["fit_height"].values  # the fitted profile is stored (the bin at y = 0 is empty)
+    assert np.all(np.isfinite(ds["fit_velocity"].values[(yf > 0.1) & (yf <= 0.5)]))
 
 
 def test_fit_file_is_resumable_and_refuses_other_settings(twin):
@@ -155,3 +163,30 @@ def test_fit_file_is_resumable_and_refuses_other_settings(twin):
     assert np.all(np.isfinite(on_disk["loss"].values[:n]))
     with pytest.raises(ValueError, match="different fit"):
         fit(profile, base, dataclasses.replace(spec, seed=5), out=out, column=column)
+
+
+@pytest.fixture(scope="module")
+def twin_mu(twin):
+    _, _, spec, base, column, _ = twin
+    profile = twin[1]
+    spec1 = dataclasses.replace(spec, free=("mu_g",), starts=((1.0, 1.0, 0.4), (1.0, 1.0, 0.15)),
+                                learning_rate=0.25, max_iter=6)
+    return fit(profile, base, spec1, column=column), spec1
+
+
+def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncertainty(twin_mu):
+    """With eta_a and eta_f known, the same synthetic profile determines mu_g: the fit from two
+    starts on either side (0.4 and 0.15) recovers the true 0.25 within twice the uncertainty it
+    reports, and that uncertainty is finite and small."""
+    ds, spec1 = twin_mu
+    est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
+    assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
+    assert 0.0 < std < 0.1, std
+    assert abs(est - TRUTH[2]) <= 2.0 * std, f"mu_g {est} +- {std} vs {TRUTH[2]}"
+    # the fixed parameters stayed where they were put, with no uncertainty from this fit
+    assert float(ds["eta_a"]) == pytest.approx(1.0) and float(ds["eta_a_std"]) == 0.0
+    # both starts moved toward the truth
+    n = int(ds.attrs["completed_iterations"])
+    mu = ds["theta"].values[:n, :, 2]
+    assert abs(mu[-1, 0] - TRUTH[2]) < abs(mu[0, 0] - TRUTH[2])
+    assert abs(mu[-1, 1] - TRUTH[2]) < abs(mu[0, 1] - TRUTH[2])

@@ -11,6 +11,14 @@ from the threshold, with error exp(-|1 - x| / w) at load ratio x: exponentially 
 distance, and the measure of the region where the error exceeds epsilon shrinks linearly in w.
 Pick w small compared with the relative spread of contact stresses in the flow (a few per cent)
 for fidelity, larger (0.1 - 0.3) for smoother gradients in parameter space.
+
+The logistic tails never reach 0 in floating point, so the pair law (``snowjax.forces``) sets
+bond states at or below ``BOND_FLOOR`` = 1e-6 to exactly 0 (broken): without it a separated pair
+kept a remnant state of ~1e-31 that could never decay. With the floor, a bond is broken once its
+load ratio passes 1 + 13.8 w (survival < 1e-6); a formation fraction below 1e-6 is not created.
+Measured per flow (tests/test_exact_vs_surrogate.py, ~200 disks, three packings): w = 0.01 gives
+the exact rule's bond count and profile within the seed spread; w = 0.5 gives 20 times more bond
+state and a 0.3 m/s slower surface.
 """
 
 from typing import NamedTuple
