@@ -33,11 +33,17 @@ state is stored too; the flow states are not, so the resumed iteration spins up 
 
 Uncertainty: at the best iterate (lowest smoothed loss over the last ``patience`` iterations of
 any start), a curvature batch evaluates the misfit at u* +- h eps_j (``curvature_pairs`` pairs)
-and at u*; a least-squares quadratic fit gives the Hessian H of chi2 (the mean over the K' data
+and at u*; a least-squares quadratic fit to these and to every member the optimiser simulated within
+2 max(h, s) of u* gives the Hessian H of chi2 (the mean over the K' data
 points of squared normalised residuals). With chi2 = (1/K') sum r^2 and Gaussian residuals, the
 negative log-likelihood is K'/2 chi2, so cov(u) = (K'/2 H)^-1. Directions with a non-positive
 eigenvalue are reported as unconstrained (infinite standard deviation) and the eigenvectors are
-written out. Physical standard deviations use the delta method (d eta/du = eta, d mu_g / du =
+written out. The misfit of a chaotic flow is noisy (nearby parameters give different
+realisations), so the Fisher part alone is overconfident; the regression's own coefficient
+covariance (residual variance x (A^T A)^-1) gives, by the delta method, the covariance of the
+fitted minimum d* = -H^-1 b, which is added. When d* lies within 2 h of u*, the estimate is
+moved to u* + d* (``polished``); otherwise u* is kept and |d*|^2 is added to the variance.
+Physical standard deviations use the delta method (d eta/du = eta, d mu_g / du =
 (hi - lo) s(u)(1 - s(u))). The reported ``*_std`` is the larger of the curvature value and the
 spread of the converged starts (the fits' run-to-run scatter), so noise that the curvature does
 not see is not hidden.
@@ -183,9 +189,46 @@ def antithetic_gradient(loss_plus, loss_minus, eps, smoothing: float):
 
 
 def quadratic_hessian(d, loss):
-    """Least-squares quadratic L(d) = c + b.d + d.H.d / 2 through samples (d [M, 3], loss [M]).
+    """Least-squares quadratic L(d) = c + b.d + d.H.d / 2 through samples (d [M, n], loss [M]).
 
-    Returns (c, b [3], H [3, 3]). Needs M >= 10."""
+    Returns (c, b [n], H [n, n]). Needs M >= 1 + n + n(n+1)/2."""
+    c, b, h, _ = quadratic_fit(d, loss)
+    return c, b, h
+
+
+def minimum_location(b, h):
+    """d* = -H^-1 b, the stationary point of the quadratic."""
+    return -np.linalg.solve(h, b)
+
+
+def location_covariance(d, loss):
+    """(d*, cov(d*)) of the fitted quadratic's minimum, from the regression's coefficient
+    covariance (residual variance x (A^T A)^-1) by the delta method; the evaluation noise of
+    the misfit (chaotic flows) enters here, not in the curvature."""
+    c, b, h, cov = quadratic_fit(d, loss)
+    n = b.size
+    iu = np.triu_indices(n)
+
+    def loc(coef):
+        bb = coef[1:1 + n]
+        hh = np.zeros((n, n))
+        hh[iu] = coef[1 + n:]
+        hh = hh + hh.T - np.diag(np.diag(hh))
+        return minimum_location(bb, hh)
+
+    coef = np.concatenate([[c], b, h[iu]])
+    d_star = loc(coef)
+    jac = np.zeros((n, coef.size))
+    for k in range(coef.size):
+        e = np.zeros(coef.size)
+        e[k] = 1e-6 * max(1.0, abs(coef[k]))
+        jac[:, k] = (loc(coef + e) - loc(coef - e)) / (2 * e[k])
+    return d_star, jac @ cov @ jac.T
+
+
+def quadratic_fit(d, loss):
+    """(c, b, H, covariance of the coefficients (c, b, upper triangle of H)) of the
+    least-squares quadratic through (d [M, n], loss [M])."""
     d, loss = np.asarray(d, float), np.asarray(loss, float)
     n = d.shape[1]
     iu = np.triu_indices(n)
@@ -198,7 +241,12 @@ def quadratic_hessian(d, loss):
     h = np.zeros((n, n))
     h[iu] = coef[1 + n:]
     h = h + h.T - np.diag(np.diag(h))
-    return float(coef[0]), coef[1:1 + n], h
+    dof = a.shape[0] - a.shape[1]
+    resid = loss - a @ coef
+    s2 = float(resid @ resid) / dof if dof > 0 else np.inf
+    with np.errstate(invalid="ignore"):
+        cov = s2 * np.linalg.pinv(a.T @ a)
+    return float(coef[0]), coef[1:1 + n], h, cov
 
 
 # -- the simulator side --------------------------------------------------------------------
@@ -280,6 +328,12 @@ def _empty(spec: FitSpec, base, profile: VelocityProfile, n_iter: int) -> xr.Dat
                                                        "misfit in u"}),
             "grad_std": (dims3, nan3.copy(), {"long_name": "standard error of grad "
                                                            "(estimator spread)"}),
+            "sample_u": (("iteration", "member", "parameter"),
+                         np.full((n_iter, s * 2 * spec.pairs, 3), np.nan),
+                         {"long_name": "u of every simulated member (start-major: +eps pairs, "
+                                       "then -eps pairs)"}),
+            "sample_loss": (("iteration", "member"), np.full((n_iter, s * 2 * spec.pairs), np.nan),
+                            {"long_name": "chi2 of every simulated member"}),
             "failed_members": (("iteration", "start"), np.zeros((n_iter, s), np.int32),
                                {"long_name": "members of the start with a simulation error"}),
             "converged": (("iteration", "start"), np.zeros((n_iter, s), np.int8),
@@ -373,6 +427,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             transient = spec.spinup if states is None else spec.relax
             losses, _, new_states, err = ev(members, states, transient)
             states = new_states if spec.warm_start else None
+            ds["sample_u"].values[it] = members
+            ds["sample_loss"].values[it] = losses
             losses = losses.reshape(n_s, 2, k_p)
             failed = np.asarray(err).reshape(n_s, 2 * k_p).astype(bool).sum(1)
             # a failed member voids its pair: both get the start's mean finite loss, so that the
@@ -452,16 +508,37 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         slots = [s_best * per + (k % per) for k in range(members.shape[0])]
         st = jax.tree_util.tree_map(lambda x: x[np.asarray(slots)], states)
     losses, profiles, _, err = ev(members, st, spec.relax if st is not None else spec.spinup)
-    ok = np.isfinite(losses)
-    fr = np.flatnonzero(spec.mask)  # the curvature of the free block only
-    _, _, h_free = quadratic_hessian(d[ok][:, fr], losses[ok])
+    # the quadratic is fitted to the curvature batch and to every member the optimiser ran
+    # within radius R of u* (R = 2 max(h, s), free coordinates): the misfit is noisy, and
+    # the many samples along the path fix its bowl much better than 2C+1 local ones
+    fr = np.flatnonzero(spec.mask)
+    su = ds["sample_u"].values[:n].reshape(-1, 3)
+    sl = ds["sample_loss"].values[:n].ravel()
+    radius = 2.0 * max(spec.curvature_step, spec.smoothing)
+    near = np.isfinite(sl) & (np.linalg.norm((su - u_best)[:, fr], axis=1) <= radius)
+    d = np.concatenate([d, su[near] - u_best])
+    losses_all = np.concatenate([losses, sl[near]])
+    ok = np.isfinite(losses_all)
+    _, _, h_free = quadratic_hessian(d[ok][:, fr], losses_all[ok])  # the free block only
+    # where the fitted quadratic has its minimum, and how well the noisy samples place it
+    if np.all(np.linalg.eigvalsh(h_free) > 0):
+        d_star, cov_loc = location_covariance(d[ok][:, fr], losses_all[ok])
+    else:
+        d_star, cov_loc = np.zeros(fr.size), np.full((fr.size, fr.size), np.inf)
+    polished = bool(np.linalg.norm(d_star) <= 2.0 * spec.curvature_step)
+    if not polished and np.all(np.isfinite(cov_loc)):
+        cov_loc = cov_loc + np.outer(d_star, d_star)  # not used: its offset counts as error
+    u_best = u_best.copy()
+    if polished:
+        u_best[fr] += d_star
     h = np.zeros((3, 3))
     h[np.ix_(fr, fr)] = h_free
     w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
     with np.errstate(divide="ignore"):
         inv_w = np.where(w_f > 0, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
     var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit
-    var_u[fr] = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
+    fisher_var = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
+    var_u[fr] = fisher_var + np.diag(cov_loc)
     w = np.full(3, np.nan)
     v = np.zeros((3, 3))
     w[: fr.size] = w_f
@@ -481,8 +558,10 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
                                                           "unconstrained direction"}),
         "fisher_eigenvectors": (("parameter", "mode"), v, {"long_name": "eigenvectors (columns) "
                                                                         "in u"}),
-        "curvature_loss": (("curvature_member",), losses,
-                           {"long_name": "chi2 at u* + d (member 0: u*)"}),
+        "curvature_loss": (("curvature_member",), losses_all,
+                           {"long_name": "chi2 of the quadratic fit's samples: the curvature "
+                                         "batch at u* + d (member 0: u*), then the optimiser's "
+                                         "members within R"}),
         "curvature_offset": (("curvature_member", "parameter"), d),
     })
     ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
@@ -490,11 +569,14 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         ds[name] = ((), float(theta_best[k]), {"long_name": f"best {name}"})
         ds[f"{name}_std"] = ((), float(std[k]), {"long_name": f"uncertainty of {name}: max of "
                                                               "curvature and start spread"})
-        ds[f"{name}_curvature_std"] = ((), float(curv_std[k]))
+        ds[f"{name}_curvature_std"] = ((), float(curv_std[k]), {
+            "long_name": f"{name} uncertainty from the curvature batch: Fisher (data) and the "
+                         "regression's placement of the minimum (evaluation noise)"})
         ds[f"{name}_start_spread"] = ((), float(spread[k]))
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
     ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
+    ds.attrs["polished"] = int(polished)  # best = curvature-batch minimum (within 2 h of u*)
     try:
         import resource
 

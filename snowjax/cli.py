@@ -303,8 +303,11 @@ def fit_settings(quick: bool):
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
     if quick:
         base = dataclasses.replace(base, config=base.config.replace(**FIT_QUICK_CONFIG))
+        # the short flows' misfit is noisy (nearby parameters give other realisations): a wide
+        # smoothing (0.6 in ln eta / logit mu_g) and curvature step, three pairs per start
         return base, FitSpec(starts=((1.0, 1.0, 0.5), (0.3, 3.0, 0.35)), spinup=2.0,
-                             relax=0.3, average=0.5, max_iter=6, patience=3, curvature_pairs=6)
+                             relax=0.3, average=0.5, max_iter=6, patience=3, curvature_pairs=6,
+                             smoothing=0.6, curvature_step=0.8, pairs=3, learning_rate=0.3)
     return base, FitSpec(warm_start=True, spinup=60.0, relax=2.0, average=5.0, max_iter=15)
 
 

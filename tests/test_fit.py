@@ -122,7 +122,7 @@ def twin(tmp_path_factory):
     base, spec = fit_settings(quick=True)
     base = dataclasses.replace(base, config=base.config.replace(dtype="float32"))
     spec = dataclasses.replace(spec, starts=((0.5, 2.0, 0.55), (2.0, 0.5, 0.4)), floor_m_s=0.1,
-                               max_iter=4, patience=3)
+                               max_iter=4, patience=3, pairs=2)
     column = build_column(base.config, base.seed)
     profile = synthetic_profile(base, TRUTH, spec, column=column)
     out = tmp_path_factory.mktemp("twin") / "fit.nc"
@@ -170,14 +170,15 @@ def twin_mu(twin):
     _, _, spec, base, column, _ = twin
     profile = twin[1]
     spec1 = dataclasses.replace(spec, free=("mu_g",), starts=((1.0, 1.0, 0.4), (1.0, 1.0, 0.15)),
-                                learning_rate=0.25, max_iter=6)
+                                max_iter=6, pairs=3)
     return fit(profile, base, spec1, column=column), spec1
 
 
 def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncertainty(twin_mu):
     """With eta_a and eta_f known, the same synthetic profile determines mu_g: the fit from two
     starts on either side (0.4 and 0.15) recovers the true 0.25 within twice the uncertainty it
-    reports, and that uncertainty is finite and small."""
+    reports, and that uncertainty is finite and small (2026-12-13: 0.232 +- 0.055; curvature
+    0.051, start spread 0.055)."""
     ds, spec1 = twin_mu
     est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
     assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
