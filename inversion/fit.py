@@ -629,12 +629,9 @@ def plot_fit(ds: xr.Dataset, path) -> Path:
     ax[1].legend(fontsize=8)
     fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')}); data: "
                  f"{ds.attrs.get('profile_method', '')}", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    from snowjax.plot import save_figure
+
+    return save_figure(fig, path, dpi=120, tight=True)
 
 
 def synthetic_profile(base, theta: Sequence[float], spec: FitSpec, column=None,

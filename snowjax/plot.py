@@ -10,7 +10,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_result", "plot_particles"]
+__all__ = ["plot_result", "plot_particles", "save_figure"]
+
+
+def save_figure(fig, path, dpi: int = 110, tight: bool = False) -> Path:
+    """Write ``fig`` to ``path`` (parent folders created) and close it."""
+    if tight:
+        fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
 
 
 def plot_result(ds, path, paper=None, title: str | None = None) -> Path:
@@ -64,11 +75,7 @@ def plot_result(ds, path, paper=None, title: str | None = None) -> Path:
     ax.set_xlabel("time [s]")
     ax.set_ylabel("kinetic energy [J/m]")
     fig.suptitle(title or ds.attrs.get("title", ""), fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_particles(position, radius, mobile, pairs, bond, length, path, velocity=None,
@@ -103,8 +110,4 @@ def plot_particles(position, radius, mobile, pairs, bond, length, path, velocity
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title + f" ({int(sel.sum())} bonds)")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -118,9 +118,6 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
     ax.set_title(f"regime map (mu_g = {g:g})", fontsize=9)
     fig.suptitle(f"snowjax sweep: rule {ds.attrs.get('rule')}, width {ds.attrs.get('width')}",
                  fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from snowjax.plot import save_figure
+
+    return save_figure(fig, path, dpi=110, tight=True)
