@@ -27,6 +27,15 @@ def quick_spec(spec):
     return dataclasses.replace(spec, config=cfg, **QUICK_TIMES)
 
 
+def _host_devices(n: int) -> None:
+    """Ask XLA for ``n`` host CPU devices (must precede the first use of the JAX backend)."""
+    import os
+
+    if n > 0:
+        flag = f"--xla_force_host_platform_device_count={n}"
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
 def _fail(msg: str) -> None:
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
@@ -228,11 +237,8 @@ def sweep(
 ):
     """Sweep eta_a x eta_f x mu_g on one packing, batched; writes one Dataset with dimensions
     (eta_a, eta_f, mu_g, height) and a per-member status, rewritten after every batch."""
-    import os
 
-    if devices > 0:  # must precede the first use of the JAX backend
-        flag = f"--xla_force_host_platform_device_count={devices}"
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    _host_devices(devices)
     from .params import ParameterError
     from .run import RunSpec
     from .setup import Start
@@ -332,11 +338,8 @@ def fit(
 ):
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
     *_std uncertainties and the profile's provenance to OUT, and a PNG of the fit."""
-    import os
 
-    if devices > 0:
-        flag = f"--xla_force_host_platform_device_count={devices}"
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    _host_devices(devices)
     from inversion.fit import fit as run_fit
     from inversion.fit import plot_fit
     from inversion.profiles import DEFAULT_PROFILES, ProfileError, load_default, load_profile
