@@ -4,6 +4,7 @@ downslope velocity after a horizon T, against central finite differences with a 
 over the parameter scale that matters for a fit).
 
     python benchmarks/gradient_horizon.py [--length 0.96 --height 0.8] [--horizons 0.01,...]
+        [--rule smooth|exact] [--width 0.05] [--dp-mode 2]
 
 Set-up: a packed column (build_column, seed 0), smooth rule w = 0.05, fp64, (eta_a, eta_f,
 mu_g) = (1, 1, 0.5), started at V_ini = 1 m/s and flowed for --spinup s; then T more seconds,
@@ -25,7 +26,11 @@ def main(argv=None):
     ap.add_argument("--length", type=float, default=0.96)
     ap.add_argument("--height", type=float, default=0.8)
     ap.add_argument("--spinup", type=float, default=0.5)
-    ap.add_argument("--horizons", default="0.01,0.03,0.1,0.3,1.0")
+    ap.add_argument("--horizons", default="0.01,0.03,0.1,0.3,1.0",
+                    help="seconds; 0.0001,0.001,0.003 = 1, 10, 30 steps")
+    ap.add_argument("--rule", default="smooth", choices=["smooth", "exact"])
+    ap.add_argument("--width", type=float, default=0.05)
+    ap.add_argument("--dp-mode", type=int, default=2)
     a = ap.parse_args(argv)
     import jax
 
@@ -39,8 +44,8 @@ def main(argv=None):
     from snowjax.step import simulator
     from snowjax.sweep import BatchEngine, member_params
 
-    cfg = Config(length=a.length, height=a.height, dtype="float64")
-    spec = RunSpec(config=cfg, rule="smooth", width=0.05, start=Start(v_ini=1.0))
+    cfg = Config(length=a.length, height=a.height, dtype="float64", dp_mode=a.dp_mode)
+    spec = RunSpec(config=cfg, rule=a.rule, width=a.width, start=Start(v_ini=1.0))
     col = build_column(cfg, 0)
     eng = BatchEngine(col, spec, devices=jax.devices()[:1])
     sim = simulator(col.system, cfg, eng.rule)
@@ -74,7 +79,8 @@ def main(argv=None):
         line = {"horizon_s": t, "steps": n, "ad": ad, "fd": fd,
                 "rel_err_vs_tangent_fd": abs(ad - fd["1e-06"]) / max(abs(fd["1e-06"]), 1e-30),
                 "rel_err_vs_smoothed_fd_0.1": abs(ad - fd["0.1"]) / max(abs(fd["0.1"]), 1e-30),
-                "grad_wall_s": round(wall, 1), "particles": int(col.n_mobile)}
+                "grad_wall_s": round(wall, 1), "particles": int(col.n_mobile),
+                "rule": a.rule, "width": a.width, "dp_mode": a.dp_mode}
         print(json.dumps(line), flush=True)
     del np
 

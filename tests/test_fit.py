@@ -177,10 +177,12 @@ def twin_mu(twin):
 def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncertainty(twin_mu):
     """With eta_a and eta_f known, the same synthetic profile determines mu_g: the fit from two
     starts on either side (0.4 and 0.15) recovers the true 0.25 within twice the uncertainty it
-    reports, and that uncertainty is finite and small (2026-12-13: 0.232 +- 0.055; curvature
-    0.051, start spread 0.055)."""
+    reports, and that uncertainty is finite and small (2026-12-13: 0.251 +- 0.054; curvature
+    0.051, start spread 0.054)."""
     ds, spec1 = twin_mu
     est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
+    print(f"mu_g twin: {est:.3f} +- {std:.3f} (curvature {float(ds['mu_g_curvature_std']):.3f},"
+          f" start spread {float(ds['mu_g_start_spread']):.3f})")
     assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
     assert 0.0 < std < 0.1, std
     assert abs(est - TRUTH[2]) <= 2.0 * std, f"mu_g {est} +- {std} vs {TRUTH[2]}"
@@ -191,3 +193,31 @@ def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncerta
     mu = ds["theta"].values[:n, :, 2]
     assert abs(mu[-1, 0] - TRUTH[2]) < abs(mu[0, 0] - TRUTH[2])
     assert abs(mu[-1, 1] - TRUTH[2]) < abs(mu[0, 1] - TRUTH[2])
+
+
+def test_plot_command_draws_a_fit_file(twin, tmp_path):
+    from typer.testing import CliRunner
+
+    from snowjax.cli import app
+
+    out = twin[-1]
+    res = CliRunner().invoke(app, ["plot", str(out), "--out", str(tmp_path / "fit.png")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, match", [
+    (["no_such_profile.csv"], "no_such_profile.csv"),
+    (["front", "--height-mode", "sideways"], "--height-mode must be"),
+    (["front", "--starts", "1,1"], "a start is (eta_a, eta_f, mu_g)"),
+    (["front", "--starts", "1,1,1.5"], "strictly inside mu_bounds"),
+])
+def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
+    from typer.testing import CliRunner
+
+    from snowjax.cli import app
+
+    res = CliRunner().invoke(app, ["fit", *args, "--out", str(tmp_path / "f.nc"), "--quick",
+                                   "--cpu-devices", "0"])
+    assert res.exit_code == 2, res.output
+    assert match in res.output
