@@ -176,13 +176,23 @@ def reproduce(
     only: str = typer.Option(None, "--only", help="comma-separated job keys or studies "
                              "(scenario, fig7a, fig7b, fig10), e.g. 'scenario_1,fig10'"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    batch_size: int = typer.Option(8, "--batch-size", help="members per compiled batch for the "
+                                   "Fig 7 jobs (1: one by one)"),
+    devices: int = typer.Option(0, "--cpu-devices", help="host CPU devices to split the "
+                                "batches over (0: JAX's default)"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
+    if batch_size < 1:
+        _fail(f"--batch-size must be >= 1, got {batch_size}")
+    if devices < 0:
+        _fail(f"--cpu-devices must be >= 0, got {devices}")
+    _host_devices(devices)
     from .reproduce import reproduce as run_all
 
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
     try:
-        summary = run_all(out, quick=quick, only=keys, progress=progress, log=typer.echo)
+        summary = run_all(out, quick=quick, only=keys, progress=progress, log=typer.echo,
+                          batch_size=batch_size)
     except ValueError as e:
         _fail(str(e))
     if summary.interrupted:

@@ -92,9 +92,20 @@ mean 25.3 against 25.8 m/s, surface 35.1 against 35.8 m/s; 3.2 m x 2.5 m, t = 42
 22.1 m/s). With eta_f = 10 a bond carries at most sigma_b A_b = 30 to 45 N, against contact forces
 of about P d ~ 750 N near the base, so the bonds cannot slow the flow much in this model.
 
-Out of scope: the paper's 2D-versus-3D remark is not reproduced (snowjax is 2D only). The jobs run
-one after the other; a batched engine for members sharing a shape (``snowjax.sweep``) is not
-used here yet.
+Out of scope: the paper's 2D-versus-3D remark is not reproduced (snowjax is 2D only).
+
+Engines. The scenarios and the transition run one at a time through :func:`snowjax.run.run`
+(each stops when *it* is steady; the transition needs scenario 1's final state). The Fig 7 jobs
+(:data:`BATCHED_STUDIES`) share the packing, the rule and the times and differ only in
+(eta_a, eta_f, mu_g) and the start, so they run as members of one compiled batch
+(:class:`snowjax.sweep.BatchEngine`, ``batch_size`` members at a time, ``--batch-size``; 1 runs
+them one by one as well). Differences a batch makes: a batch runs until *all* its members are
+steady (or t_max), so a member that settled early is recorded later than it would be alone and
+its status is the steady test at the end of the batch's transient; the forces are summed in
+another order, so trajectories agree with the one-by-one run only to rounding, which the chaotic
+flow then amplifies (statistics, not trajectories, are comparable). ``reproduce_engine`` in each
+file says which engine wrote it. A batch interrupted by Ctrl-C loses its unfinished members
+(they rerun on resume); the files of finished batches stay.
 """
 
 from __future__ import annotations
@@ -491,6 +502,7 @@ def _run_job(job: Job, out: Path, progress: bool, mode: Mode):
     ds.attrs["reproduce_job"] = _job_json(job)
     ds.attrs["reproduce_mode"] = mode.name
     ds.attrs["reproduce_study"] = job.study
+    ds.attrs["reproduce_engine"] = "snowjax.run.run (one job at a time)"
     if recorder is not None:
         ds = recorder.add_to(ds)
         sch = kwargs["schedule"]
@@ -501,6 +513,115 @@ def _run_job(job: Job, out: Path, progress: bool, mode: Mode):
             ds.attrs[f"ramp_{name}_end"] = float(getattr(sch.end, name))
     write_dataset(ds, out / f"{job.key}.nc")
     return read_dataset(out / f"{job.key}.nc"), result.status == "interrupted"
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched jobs: members that share a shape run as one compiled batch (snowjax.sweep)
+
+BATCHED_STUDIES = ("fig7a", "fig7b")
+
+
+def _group_key(job: Job) -> str:
+    """Jobs with the same key share everything but (eta_a, eta_f, mu_g) and the start, so they
+    can run as members of one :class:`snowjax.sweep.BatchEngine` batch."""
+    from .io import spec_to_json
+
+    shared = dataclasses.replace(job.spec, eta_a=1.0, eta_f=1.0, ground_friction=0.5,
+                                 start=Start(), name="")
+    return spec_to_json(shared)
+
+
+def _member_start(engine, start: Start):
+    """The initial State of one member (its own initial velocity and bonding)."""
+    from .setup import bond_all_contacts, initial_velocity
+
+    col, cfg = engine.column, engine.config
+    vel = initial_velocity(col.position, np.asarray(engine.system.mobile), start, cfg)
+    # the engine's own list: every member must share its static PyTree metadata to be stacked
+    st = engine.sim.init_fn(col.position, vel, neighbors=engine.start.neighbors)
+    if start.bonded:
+        st = bond_all_contacts(st, engine.system, cfg.length)
+    return st
+
+
+def _member_result(job: Job, engine, params, m: int, res: dict, wall: float):
+    """A :class:`snowjax.run.RunResult` for member ``m`` of a finished batch."""
+    from .run import RunResult
+
+    st = res["state"]
+    system = engine.system
+    p = type(params)(*(float(np.ravel(v)[m]) for v in params))
+    series = np.asarray(res["series"], float)
+    pairs = np.asarray(st.neighbors.idx)
+    return RunResult(
+        spec=job.spec, sigma_ref=float(engine.sigma_ref), params=p,
+        times=np.asarray(res["times"], float), kinetic_energy=series[:, 0],
+        mean_velocity=series[:, 1], max_velocity=series[:, 2], bonds=series[:, 3],
+        contacts=series[:, 4], profiles=res.get("profiles"), status=res["status"],
+        steady_time=res["steady_time"], steady_drift=res["steady_drift"], wall_time=wall,
+        steps=res["steps"], n_mobile=engine.column.n_mobile,
+        packing_volume_fraction=engine.column.packing_volume_fraction,
+        final_position=np.asarray(st.position), final_radius=np.asarray(system.radius),
+        final_mobile=np.asarray(system.mobile), final_pairs=pairs,
+        final_bond=np.asarray(st.history.bond), reallocations=engine.reallocations,
+        frames=int(res["frames"]),
+        final_state=WarmStart(
+            position=np.asarray(st.position), velocity=np.asarray(st.velocity),
+            angular_velocity=np.asarray(st.angular_velocity), radius=np.asarray(system.radius),
+            pairs=pairs, history=ContactHistory(*(np.asarray(h) for h in st.history)),
+            time=float(st.time)))
+
+
+def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, devices=None):
+    """Run ``group`` (jobs of one :func:`_group_key`) as one batch; yields (job, dataset or None,
+    error or None) per member, after writing its file. A member that fails (its error bits set)
+    does not stop the others."""
+    from .io import read_dataset, result_to_dataset, write_dataset
+    from .run import _engine
+    from .sweep import BatchEngine, run_batch
+
+    spec = group[0].spec
+    column = _engine(spec.config, int(spec.seed), spec.rule, float(spec.width)).column
+    engine = BatchEngine(column, spec, devices=devices)
+    ndev = len(engine.devices)
+    live = len(group)
+    batch = int(math.ceil(live / ndev) * ndev) if ndev > 1 else live
+    padded = list(group) + [group[-1]] * (batch - live)
+    params = engine.params([j.spec.eta_a for j in padded], [j.spec.eta_f for j in padded],
+                           [j.spec.ground_friction for j in padded])
+    start = engine.adopt([_member_start(engine, j.spec.start) for j in padded])
+    bar = tick = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=None, unit="s", desc=f"batch of {live}", bar_format=(
+            "{desc} t={n:.1f} s [{elapsed}]"))
+
+        def tick(t):
+            bar.n = t
+            bar.refresh()
+    t0 = _time.perf_counter()
+    try:
+        results = run_batch(engine, params, live, progress=tick, start=start)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = (_time.perf_counter() - t0) / live  # each member's share of the batch
+    for m, (job, res) in enumerate(zip(group, results, strict=True)):
+        if res["error_code"]:
+            yield job, None, res["status"]
+            continue
+        result = _member_result(job, engine, params, m, res, wall)
+        ds = result_to_dataset(result)
+        ds = _add_final_state(ds, result.final_state, result.final_mobile)
+        ds.attrs["reproduce_job"] = _job_json(job)
+        ds.attrs["reproduce_mode"] = mode.name
+        ds.attrs["reproduce_study"] = job.study
+        ds.attrs["reproduce_engine"] = (f"snowjax.sweep.BatchEngine, member {m + 1} of a batch "
+                                        f"of {live} on {ndev} device(s); wall_time_s is its "
+                                        "share of the batch")
+        write_dataset(ds, out / f"{job.key}.nc")
+        yield job, read_dataset(out / f"{job.key}.nc"), None
 
 
 def _params_from_attrs(ds):
@@ -756,14 +877,20 @@ class Summary(NamedTuple):
 
 
 def reproduce(out, quick: bool = False, only: list[str] | None = None, progress: bool = True,
-              mode: Mode | None = None, log: Callable[[str], None] = print) -> Summary:
+              mode: Mode | None = None, log: Callable[[str], None] = print,
+              batch_size: int = 8, devices=None) -> Summary:
     """Run (or resume) the reproduction into directory ``out``; see the module docstring.
 
     ``only``: job keys or study names ("scenario", "fig7a", "fig7b", "fig10") to restrict to;
     a dependency (scenario_1 for the transition) is added. ``mode`` overrides quick/full.
+    ``batch_size``: members per batch for the studies of :data:`BATCHED_STUDIES` (1: every job
+    alone through :func:`snowjax.run.run`); ``devices``: JAX devices the batches are split over
+    (default: all local devices).
     """
     from .io import read_dataset
 
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     wall0 = _time.perf_counter()
     mode = mode or (QUICK if quick else FULL)
     out = Path(out)
@@ -781,41 +908,84 @@ def reproduce(out, quick: bool = False, only: list[str] | None = None, progress:
 
     ran, skipped, results, failed = [], [], {}, {}
     interrupted = False
-    for k, job in enumerate(todo, 1):
+    handled: set[str] = set()
+    index = {j.key: k for k, j in enumerate(todo, 1)}
+
+    def tag(job):
+        return f"[{index[job.key]}/{len(todo)}] {job.key}"
+
+    def pending(job) -> bool:
+        """False (and the job's outcome recorded) when it needs no run now."""
         path = out / f"{job.key}.nc"
-        tag = f"[{k}/{len(todo)}] {job.key}"
         stale = job.depends is not None and job.depends in ran
         if not stale and job_done(path, job):
             skipped.append(job.key)
             results[job.key] = read_dataset(path)
-            log(f"{tag}: done already ({results[job.key].attrs['status']}), skipped")
-            continue
+            log(f"{tag(job)}: done already ({results[job.key].attrs['status']}), skipped")
+            return False
         err = None if stale else _failure(out, job)
         if err is not None:
             skipped.append(job.key)
             failed[job.key] = err
-            log(f"{tag}: failed in an earlier run ({err}), skipped")
-            continue
+            log(f"{tag(job)}: failed in an earlier run ({err}), skipped")
+            return False
         if job.depends is not None and job.depends not in results:
             failed[job.key] = f"needs {job.depends}, which has no result"
-            log(f"{tag}: {failed[job.key]}, skipped")
+            log(f"{tag(job)}: {failed[job.key]}, skipped")
+            return False
+        return True
+
+    def record_failure(job, error: str):
+        failed[job.key] = error
+        ran.append(job.key)
+        (out / f"{job.key}.failed.json").write_text(json.dumps(
+            {"job": _job_json(job), "error": error}))
+        log(f"{tag(job)}: FAILED: {error}")
+
+    def record_success(job, ds, wall):
+        (out / f"{job.key}.failed.json").unlink(missing_ok=True)
+        results[job.key] = ds
+        ran.append(job.key)
+        log(f"{tag(job)}: {ds.attrs['status']} in {wall:.1f} s wall, wrote "
+            f"{out / f'{job.key}.nc'}")
+
+    for job in todo:
+        if job.key in handled:
             continue
-        log(f"{tag}: running ({job.spec.name})")
+        handled.add(job.key)
+        if batch_size > 1 and job.study in BATCHED_STUDIES and job.depends is None:
+            # this job and every later pending job of its shape, in batches of batch_size
+            key = _group_key(job)
+            group = [j for j in todo if (j.key == job.key or j.key not in handled)
+                     and j.study in BATCHED_STUDIES and j.depends is None
+                     and _group_key(j) == key]
+            handled.update(j.key for j in group)
+            group = [j for j in group if pending(j)]
+            try:
+                for k in range(0, len(group), batch_size):
+                    members = group[k:k + batch_size]
+                    log(f"batch of {len(members)}: " + ", ".join(j.key for j in members))
+                    t0 = _time.perf_counter()
+                    for j, ds, err in _run_batched(members, out, mode, progress, devices):
+                        if err is not None:
+                            record_failure(j, err)
+                        else:
+                            record_success(j, ds, _time.perf_counter() - t0)
+            except KeyboardInterrupt:
+                interrupted = True
+                log("interrupted inside a batch: its members are rerun on resume; stopping")
+                break
+            continue
+        if not pending(job):
+            continue
+        log(f"{tag(job)}: running ({job.spec.name})")
         t0 = _time.perf_counter()
         try:
             ds, interrupted = _run_job(job, out, progress, mode)
         except SimulationError as e:
-            failed[job.key] = str(e)
-            ran.append(job.key)
-            (out / f"{job.key}.failed.json").write_text(json.dumps(
-                {"job": _job_json(job), "error": str(e)}))
-            log(f"{tag}: FAILED: {e}")
+            record_failure(job, str(e))
             continue
-        (out / f"{job.key}.failed.json").unlink(missing_ok=True)
-        results[job.key] = ds
-        ran.append(job.key)
-        log(f"[{k}/{len(todo)}] {job.key}: {ds.attrs['status']} in "
-            f"{_time.perf_counter() - t0:.1f} s wall, wrote {path}")
+        record_success(job, ds, _time.perf_counter() - t0)
         if interrupted:
             log("interrupted: stopping; run again to resume")
             break

@@ -328,8 +328,13 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
               start=None) -> list[dict]:
     """Run one batch (members [B], of which the first ``n_live`` are real) to steady state and
     record it. Returns one dict of results per real member (``"state"``: its final State on the
-    host, for warm starts). ``start``: batched States to start from instead of the common start
-    (warm starts; their clocks are reset to 0 so that t_min and t_max count from the start)."""
+    host, for warm starts; ``"times"`` [chunks] and ``"series"`` [chunks, 5]: the observables
+    kinetic energy, mean and max downslope velocity, bond and contact counts after every chunk,
+    recording included; ``"frames"``: snapshots recorded). The batch runs until *every* live
+    member is steady (or t_max), so a member that settled early keeps running, and its steady
+    flag is the one evaluated at the end of the transient. ``start``: batched States to start
+    from instead of the common start (warm starts, or members with their own start conditions;
+    their clocks are reset to 0 so that t_min and t_max count from the start)."""
     spec, cfg = engine.spec, engine.config
     batch = int(params.bond_force.shape[0])
     if start is None:
@@ -357,18 +362,22 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
     frames = []
     for _ in range(n_frames):
         states, obs = engine.run_chunk(states, params, chunk)
+        times.append(float(np.asarray(states.time).max()))
         series.append(obs)
         frames.append(engine.snapshots(states, params))
         if progress is not None:
             progress(float(np.asarray(states.time).max()))
     err = np.asarray(states.error)
+    obs_all = np.array(series)  # [chunks, B, 5]
     out = []
     for m in range(n_live):
         res = {"error_code": int(err[m]), "steps": int(np.asarray(states.step)[m]),
-               "final": series[-1][m],
+               "final": series[-1][m], "frames": n_frames,
+               "times": np.array(times), "series": obs_all[:, m, :],
                "state": jax.tree_util.tree_map(lambda x, m=m: np.asarray(x[m]), states)}
         st = steady[m]
         res["steady_time"] = float(st.time) if st is not None else float("nan")
+        res["steady_drift"] = float(st.relative_drift) if st is not None else float("nan")
         res["status"] = _member_status(int(err[m]), st is not None and st.steady)
         if not err[m]:
             member_frames = [jax.tree_util.tree_map(lambda x, m=m: x[m], f) for f in frames]

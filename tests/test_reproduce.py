@@ -220,3 +220,52 @@ def test_warm_start_continues_the_same_trajectory():
         history=ContactHistory(*(np.zeros_like(h) for h in hist)))
     other = run(spec(0.1), progress=False, warm_start=amnesic)
     assert abs(other.kinetic_energy[-1] / whole.kinetic_energy[-1] - 1) > 1e-4
+
+
+def _tiny_mode():
+    from snowjax.cli import quick_spec
+    from snowjax.run import RunSpec
+
+    cfg = quick_spec(RunSpec()).config.replace(dtype="float64")
+    return R.Mode(name="tiny", config=cfg, t_min=0.01, t_max=0.01, record_duration=0.01,
+                  steady_window=0.02, fig7_mu_g=(0.2, 0.5), decay_v_ini=(3.0, 10.0),
+                  decay_duration=0.01, ramp_duration=0.01, hold_duration=0.01,
+                  profile_window=0.01, record_interval=0.005)
+
+
+@slow
+def test_batched_fig7_jobs_equal_the_one_by_one_runs(tmp_path):
+    """The Fig 7 jobs run as one BatchEngine batch write the same files as one by one: the same
+    series and profiles (float64, 200 steps: agreement to rounding; the batch sums forces in
+    another order), the same table rows, and a ``reproduce_engine`` that says which engine."""
+    mode = _tiny_mode()
+    quiet = dict(progress=False, log=lambda s: None, mode=mode, only=["fig7a", "fig7b"])
+    batched = R.reproduce(tmp_path / "batch", batch_size=8, **quiet)
+    alone = R.reproduce(tmp_path / "alone", batch_size=1, **quiet)
+    keys = [j.key for j in R.jobs(mode) if j.study in R.BATCHED_STUDIES]
+    assert sorted(batched.ran) == sorted(keys) == sorted(alone.ran)
+    for key in keys:
+        b = read_dataset(tmp_path / "batch" / f"{key}.nc")
+        a = read_dataset(tmp_path / "alone" / f"{key}.nc")
+        assert "BatchEngine" in b.attrs["reproduce_engine"]
+        assert "run.run" in a.attrs["reproduce_engine"]
+        for name in ("mu_g", "start_v_ini", "bond_force_F_a_N", "steps", "frames"):
+            assert b.attrs[name] == a.attrs[name], (key, name)
+        np.testing.assert_allclose(b["time"], a["time"], rtol=0, atol=1e-12)
+        for name in ("mean_velocity", "kinetic_energy", "bond_count"):
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-7, atol=1e-9, err_msg=key)
+        np.testing.assert_allclose(b["velocity"], a["velocity"], rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(b["final_position"], a["final_position"], atol=1e-10)
+    # the members differ (a batch is not one run copied): the decays start at 3 and 10 m/s
+    v3 = read_dataset(tmp_path / "batch" / "fig7b_v3.nc")["mean_velocity"].values
+    v10 = read_dataset(tmp_path / "batch" / "fig7b_v10.nc")["mean_velocity"].values
+    assert v10[0] > 2 * v3[0]
+    # resuming a batched directory redoes nothing
+    again = R.reproduce(tmp_path / "batch", batch_size=8, **quiet)
+    assert again.ran == [] and sorted(again.skipped) == sorted(keys)
+
+
+def test_cli_reproduce_rejects_a_bad_batch_size(tmp_path):
+    res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path),
+                                   "--batch-size", "0"])
+    assert res.exit_code == 2 and "--batch-size must be >= 1" in res.output
