@@ -95,17 +95,17 @@ of about P d ~ 750 N near the base, so the bonds cannot slow the flow much in th
 Out of scope: the paper's 2D-versus-3D remark is not reproduced (snowjax is 2D only).
 
 Engines. The scenarios and the transition run one at a time through :func:`snowjax.run.run`
-(each stops when *it* is steady; the transition needs scenario 1's final state). The Fig 7 jobs
-(:data:`BATCHED_STUDIES`) share the packing, the rule and the times and differ only in
-(eta_a, eta_f, mu_g) and the start, so they run as members of one compiled batch
-(:class:`snowjax.sweep.BatchEngine`, ``batch_size`` members at a time, ``--batch-size``; 1 runs
-them one by one as well). Differences a batch makes: a batch runs until *all* its members are
-steady (or t_max), so a member that settled early is recorded later than it would be alone and
-its status is the steady test at the end of the batch's transient; the forces are summed in
-another order, so trajectories agree with the one-by-one run only to rounding, which the chaotic
-flow then amplifies (statistics, not trajectories, are comparable). ``reproduce_engine`` in each
-file says which engine wrote it. A batch interrupted by Ctrl-C loses its unfinished members
-(they rerun on resume); the files of finished batches stay.
+(the transition needs scenario 1's final state). The Fig 7 jobs (:data:`BATCHED_STUDIES`) share
+the packing, the rule and the times and differ only in (eta_a, eta_f, mu_g) and the start, so
+they run as members of one compiled batch of ``batch_size`` slots (``--batch-size``; 1 runs them
+one by one as well), fed as a work queue (:func:`snowjax.sweep.run_queue`): each member follows
+``run``'s procedure on its own clock (steady test from t_min, t_max, then its own recording) and
+leaves its slot to the next job when done, so a member that stops early does not wait for the
+slowest. The forces are summed in another order in a batch, so trajectories agree with the
+one-by-one run only to rounding, which the chaotic flow then amplifies (statistics, not
+trajectories, are comparable; tested to agree over 200 steps in float64). ``reproduce_engine``
+in each file says which engine wrote it. Each batched job's file is written as it finishes, so
+Ctrl-C loses only the jobs still in their slots (they rerun on resume).
 """
 
 from __future__ import annotations
@@ -572,56 +572,55 @@ def _member_result(job: Job, engine, params, m: int, res: dict, wall: float):
             time=float(st.time)))
 
 
-def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, devices=None):
-    """Run ``group`` (jobs of one :func:`_group_key`) as one batch; yields (job, dataset or None,
-    error or None) per member, after writing its file. A member that fails (its error bits set)
-    does not stop the others."""
+def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, slots: int,
+                 devices=None, emit=None):
+    """Run ``group`` (jobs of one :func:`_group_key`) through ``slots`` batch slots as a work
+    queue (:func:`snowjax.sweep.run_queue`); ``emit(job, dataset or None, error or None)`` is
+    called as each member finishes, after its file is written. A member that fails (its error
+    bits set) does not stop the others."""
     from .io import read_dataset, result_to_dataset, write_dataset
     from .run import _engine
-    from .sweep import BatchEngine, run_batch
+    from .sweep import BatchEngine, run_queue
 
     spec = group[0].spec
     column = _engine(spec.config, int(spec.seed), spec.rule, float(spec.width)).column
     engine = BatchEngine(column, spec, devices=devices)
-    ndev = len(engine.devices)
-    live = len(group)
-    batch = int(math.ceil(live / ndev) * ndev) if ndev > 1 else live
-    padded = list(group) + [group[-1]] * (batch - live)
-    params = engine.params([j.spec.eta_a for j in padded], [j.spec.eta_f for j in padded],
-                           [j.spec.ground_friction for j in padded])
-    start = engine.adopt([_member_start(engine, j.spec.start) for j in padded])
+    values = np.array([[j.spec.eta_a, j.spec.eta_f, j.spec.ground_friction] for j in group])
+    params = engine.params(values[:, 0], values[:, 1], values[:, 2])
+    starts = [_member_start(engine, j.spec.start) for j in group]
     bar = tick = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=None, unit="s", desc=f"batch of {live}", bar_format=(
-            "{desc} t={n:.1f} s [{elapsed}]"))
+        bar = tqdm(total=len(group), unit="job", desc="batched jobs")
 
-        def tick(t):
-            bar.n = t
-            bar.refresh()
-    t0 = _time.perf_counter()
-    try:
-        results = run_batch(engine, params, live, progress=tick, start=start)
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = (_time.perf_counter() - t0) / live  # each member's share of the batch
-    for m, (job, res) in enumerate(zip(group, results, strict=True)):
+        def tick(done, total, t):
+            bar.n = done
+            bar.set_postfix_str(f"latest member at t={t:.1f} s")
+
+    def on_result(k, res):
+        job = group[k]
         if res["error_code"]:
-            yield job, None, res["status"]
-            continue
-        result = _member_result(job, engine, params, m, res, wall)
+            emit(job, None, res["status"])
+            return
+        result = _member_result(job, engine, params, k, res, res["wall_time"])
         ds = result_to_dataset(result)
         ds = _add_final_state(ds, result.final_state, result.final_mobile)
         ds.attrs["reproduce_job"] = _job_json(job)
         ds.attrs["reproduce_mode"] = mode.name
         ds.attrs["reproduce_study"] = job.study
-        ds.attrs["reproduce_engine"] = (f"snowjax.sweep.BatchEngine, member {m + 1} of a batch "
-                                        f"of {live} on {ndev} device(s); wall_time_s is its "
-                                        "share of the batch")
+        ds.attrs["reproduce_engine"] = (
+            f"snowjax.sweep.run_queue (BatchEngine), {min(slots, len(group))} slots for "
+            f"{len(group)} jobs on {len(engine.devices)} device(s); wall_time_s is the job's "
+            "share of the batch while it held a slot")
         write_dataset(ds, out / f"{job.key}.nc")
-        yield job, read_dataset(out / f"{job.key}.nc"), None
+        emit(job, read_dataset(out / f"{job.key}.nc"), None)
+
+    try:
+        run_queue(engine, values, starts, slots=slots, progress=tick, on_result=on_result)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _params_from_attrs(ds):
@@ -962,18 +961,21 @@ def reproduce(out, quick: bool = False, only: list[str] | None = None, progress:
             handled.update(j.key for j in group)
             group = [j for j in group if pending(j)]
             try:
-                for k in range(0, len(group), batch_size):
-                    members = group[k:k + batch_size]
-                    log(f"batch of {len(members)}: " + ", ".join(j.key for j in members))
-                    t0 = _time.perf_counter()
-                    for j, ds, err in _run_batched(members, out, mode, progress, devices):
+                if group:
+                    log(f"{len(group)} jobs in {min(batch_size, len(group))} batch slots: "
+                        + ", ".join(j.key for j in group))
+
+                    def emit(j, ds, err):
                         if err is not None:
                             record_failure(j, err)
                         else:
-                            record_success(j, ds, _time.perf_counter() - t0)
+                            record_success(j, ds, float(ds.attrs["wall_time_s"]))
+
+                    _run_batched(group, out, mode, progress, batch_size, devices, emit)
             except KeyboardInterrupt:
                 interrupted = True
-                log("interrupted inside a batch: its members are rerun on resume; stopping")
+                log("interrupted: the batched jobs that had finished are written; the others "
+                    "rerun on resume; stopping")
                 break
             continue
         if not pending(job):

@@ -61,7 +61,8 @@ from .stability import check_time_step
 from .state import ErrorCode, describe_error
 from .step import kinetic_energy, needs_rebuild, simulator
 
-__all__ = ["SweepSpec", "BatchEngine", "run_sweep", "sweep_to_dataset", "member_params"]
+__all__ = ["SweepSpec", "BatchEngine", "run_sweep", "run_queue", "sweep_to_dataset",
+           "member_params"]
 
 DONE = ("complete", "not-steady")
 
@@ -384,6 +385,132 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
             res["profiles"] = coarse_grain_frames(member_frames, cfg)
         out.append(res)
     return out
+
+
+def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress=None,
+              on_result=None) -> list[dict]:
+    """Run members through ``slots`` batch slots as a work queue: each member leaves its slot
+    when it is done and the next pending member takes the slot, so the batch never waits for
+    its slowest member.
+
+    ``values``: [M, 3] (eta_a, eta_f, mu_g) per member; ``starts``: M States to start from
+    (None: the common start of ``engine``). Every member follows :func:`snowjax.run.run`'s
+    procedure on its own clock (reset to 0 when it joins): chunks of ``record_interval`` until
+    its kinetic energy is steady (tested from ``t_min`` on) or ``t_max``, then ``record_duration``
+    of snapshots, coarse-grained. A member whose error bits are set leaves at once (status
+    ``failed: ...``). ``on_result(k, result)`` is called as each member ``k`` finishes (results
+    as :func:`run_batch`'s, plus ``"wall_time"``: the member's share of the batch's wall time
+    while it held its slot). Returns the results in member order.
+
+    Slots whose member has finished while the queue is empty keep stepping a stale copy until
+    the last member is done (their results are ignored). ``slots`` is rounded up to a multiple
+    of the device count and down to the number of members.
+    """
+    spec, cfg = engine.spec, engine.config
+    values = np.asarray(values, float).reshape(-1, 3)
+    n_members = values.shape[0]
+    if n_members == 0:
+        return []
+    ndev = len(engine.devices)
+    slots = max(1, min(int(slots), n_members))
+    if ndev > 1:
+        slots = int(math.ceil(slots / ndev) * ndev)
+    params_all = engine.params(values[:, 0], values[:, 1], values[:, 2])
+    if starts is None:
+        starts = [engine.start] * n_members
+    chunk = max(1, int(round(spec.record_interval / cfg.dt)))
+    n_frames = max(1, int(round(spec.record_duration / spec.record_interval)))
+    queue = list(range(n_members))
+    first = [queue.pop(0) if queue else n_members - 1 for _ in range(slots)]
+    states = engine.adopt([starts[k] for k in first])
+    states = states._replace(time=jnp.zeros_like(states.time),
+                             step=jnp.zeros_like(states.step))
+    params = jax.tree_util.tree_map(lambda v: v[np.asarray(first)], params_all)
+    slot_member = list(first[:min(slots, n_members)]) + [None] * max(0, slots - n_members)
+    t_join = _time.perf_counter()
+    book = {k: {"times": [], "series": [], "frames": [], "steady": None, "joined": t_join}
+            for k in first}
+    results: list = [None] * n_members
+
+    def finish(m, k, err_code):
+        b = book.pop(k)
+        st = b["steady"]
+        res = {"error_code": int(err_code), "steps": int(np.asarray(states.step)[m]),
+               "final": b["series"][-1], "frames": len(b["frames"]),
+               "times": np.array(b["times"]), "series": np.array(b["series"]),
+               "state": jax.tree_util.tree_map(lambda x: np.asarray(x[m]), states),
+               "steady_time": float(st.time) if st is not None else float("nan"),
+               "steady_drift": float(st.relative_drift) if st is not None else float("nan"),
+               "status": _member_status(int(err_code), st is not None and st.steady),
+               "wall_time": (_time.perf_counter() - b["joined"]) / slots}
+        if not err_code:
+            res["profiles"] = coarse_grain_frames(b["frames"], cfg)
+        results[k] = res
+        if on_result is not None:
+            on_result(k, res)
+
+    def join(m, k):
+        """Member k takes slot m (its state conformed to the batch's neighbour list)."""
+        nonlocal states, params
+        new = _conform(engine, starts[k], states.neighbors, m)
+        new = new._replace(time=jnp.zeros_like(new.time), step=jnp.zeros_like(new.step))
+        states = jax.tree_util.tree_map(lambda b, x: b.at[m].set(x), states, new)
+        params = jax.tree_util.tree_map(lambda b, x: b.at[m].set(x[k]), params, params_all)
+        book[k] = {"times": [], "series": [], "frames": [], "steady": None,
+                   "joined": _time.perf_counter()}
+        slot_member[m] = k
+
+    while any(k is not None for k in slot_member):
+        states, obs = engine.run_chunk(states, params, chunk)
+        err = np.asarray(states.error)
+        t_all = np.asarray(states.time, float)
+        recording = [m for m, k in enumerate(slot_member)
+                     if k is not None and book[k]["steady"] is not None and not err[m]]
+        snaps = engine.snapshots(states, params) if recording else None
+        for m, k in enumerate(slot_member):
+            if k is None:
+                continue
+            b = book[k]
+            t = float(t_all[m])
+            b["times"].append(t)
+            b["series"].append(obs[m])
+            done = False
+            if err[m]:
+                done = True
+            elif b["steady"] is not None:  # recording
+                b["frames"].append(jax.tree_util.tree_map(lambda x, m=m: x[m], snaps))
+                done = len(b["frames"]) >= n_frames
+            elif t + 1e-9 >= spec.t_min:
+                st = steady_state(b["times"], np.array(b["series"])[:, 0],
+                                  window=spec.steady_window, tolerance=spec.steady_tolerance)
+                if st.steady or t >= spec.t_max - 1e-9:
+                    b["steady"] = st  # recording starts with the next chunk
+            if done:
+                finish(m, k, err[m])
+                slot_member[m] = None
+                if queue:
+                    join(m, queue.pop(0))
+        if progress is not None:
+            progress(sum(r is not None for r in results), n_members,
+                     float(max(t_all[m] for m, k in enumerate(slot_member) if k is not None)
+                           if any(k is not None for k in slot_member) else t_all.max()))
+    return results
+
+
+def _conform(engine: BatchEngine, state, template, m: int):
+    """``state`` on the batch's neighbour list (``template``, slot ``m``): a state made from
+    another allocation (other capacity or static metadata, e.g. before a reallocation) is
+    rebuilt into it, with its contact history remapped."""
+    s = jax.tree_util.tree_map(jnp.asarray, state)
+    one = jax.tree_util.tree_map(lambda x: x[m], template)
+    if jax.tree_util.tree_structure(s.neighbors) == jax.tree_util.tree_structure(one) and (
+            np.shape(s.neighbors.idx) == np.shape(one.idx)):
+        return s
+    n = int(np.shape(s.position)[0])
+    nbrs = engine.sim.builder.rebuild(s.position, one)
+    hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
+    return s._replace(neighbors=nbrs, history=hist, displacement=jnp.zeros_like(s.displacement),
+                      band=engine.sim.builder.bands(s.position))
 
 
 # -- Dataset --------------------------------------------------------------------------------

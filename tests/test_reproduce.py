@@ -235,19 +235,20 @@ def _tiny_mode():
 
 @slow
 def test_batched_fig7_jobs_equal_the_one_by_one_runs(tmp_path):
-    """The Fig 7 jobs run as one BatchEngine batch write the same files as one by one: the same
-    series and profiles (float64, 200 steps: agreement to rounding; the batch sums forces in
-    another order), the same table rows, and a ``reproduce_engine`` that says which engine."""
+    """The six Fig 7 jobs run through 4 batch slots (two jobs join slots freed by finished ones)
+    write the same files as one by one: the same series and profiles (float64, 200 steps:
+    agreement to rounding; the batch sums forces in another order) and a ``reproduce_engine``
+    that says which engine wrote them."""
     mode = _tiny_mode()
     quiet = dict(progress=False, log=lambda s: None, mode=mode, only=["fig7a", "fig7b"])
-    batched = R.reproduce(tmp_path / "batch", batch_size=8, **quiet)
+    batched = R.reproduce(tmp_path / "batch", batch_size=4, **quiet)
     alone = R.reproduce(tmp_path / "alone", batch_size=1, **quiet)
     keys = [j.key for j in R.jobs(mode) if j.study in R.BATCHED_STUDIES]
     assert sorted(batched.ran) == sorted(keys) == sorted(alone.ran)
     for key in keys:
         b = read_dataset(tmp_path / "batch" / f"{key}.nc")
         a = read_dataset(tmp_path / "alone" / f"{key}.nc")
-        assert "BatchEngine" in b.attrs["reproduce_engine"]
+        assert "run_queue" in b.attrs["reproduce_engine"]
         assert "run.run" in a.attrs["reproduce_engine"]
         for name in ("mu_g", "start_v_ini", "bond_force_F_a_N", "steps", "frames"):
             assert b.attrs[name] == a.attrs[name], (key, name)
@@ -261,7 +262,7 @@ def test_batched_fig7_jobs_equal_the_one_by_one_runs(tmp_path):
     v10 = read_dataset(tmp_path / "batch" / "fig7b_v10.nc")["mean_velocity"].values
     assert v10[0] > 2 * v3[0]
     # resuming a batched directory redoes nothing
-    again = R.reproduce(tmp_path / "batch", batch_size=8, **quiet)
+    again = R.reproduce(tmp_path / "batch", batch_size=4, **quiet)
     assert again.ran == [] and sorted(again.skipped) == sorted(keys)
 
 
