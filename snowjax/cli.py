@@ -243,10 +243,13 @@ def sweep(
                                 "CPU devices (0: as configured by XLA_FLAGS)"),
     max_batches: int = typer.Option(None, "--max-batches", hidden=True,
                                     help="stop after this many batches (tests)"),
+    fixed_batches: bool = typer.Option(False, "--fixed-batches", help="run fixed batches, "
+                                       "each until its slowest member is done, instead of "
+                                       "refilling a slot as soon as its member finishes"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Sweep eta_a x eta_f x mu_g on one packing, batched; writes one Dataset with dimensions
-    (eta_a, eta_f, mu_g, height) and a per-member status, rewritten after every batch."""
+    (eta_a, eta_f, mu_g, height) and a per-member status, rewritten as members finish."""
 
     _host_devices(devices)
     from .params import ParameterError
@@ -295,7 +298,8 @@ def sweep(
 
             jax.config.update("jax_enable_x64", True)
         ds = run_sweep(sw, out=out, progress=progress, max_batches=max_batches,
-                       scheduler=scheduler, warm_start=warm_start)
+                       scheduler=scheduler, warm_start=warm_start,
+                       queue=not fixed_batches)
     except (ParameterError, ValueError) as e:
         _fail(str(e))
     status = [s for s in ds["status"].values.ravel() if s != "not-requested"]

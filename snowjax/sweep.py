@@ -393,14 +393,16 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
     when it is done and the next pending member takes the slot, so the batch never waits for
     its slowest member.
 
-    ``values``: [M, 3] (eta_a, eta_f, mu_g) per member; ``starts``: M States to start from
-    (None: the common start of ``engine``). Every member follows :func:`snowjax.run.run`'s
-    procedure on its own clock (reset to 0 when it joins): chunks of ``record_interval`` until
-    its kinetic energy is steady (tested from ``t_min`` on) or ``t_max``, then ``record_duration``
-    of snapshots, coarse-grained. A member whose error bits are set leaves at once (status
-    ``failed: ...``). ``on_result(k, result)`` is called as each member ``k`` finishes (results
-    as :func:`run_batch`'s, plus ``"wall_time"``: the member's share of the batch's wall time
-    while it held its slot). Returns the results in member order.
+    ``values``: [M, 3] (eta_a, eta_f, mu_g) per member; ``starts``: M States to start from, or
+    a function k -> State or None called when member k takes a slot (warm starts from members
+    finished by then); None: the common start of ``engine``. Every member follows
+    :func:`snowjax.run.run`'s procedure on its own clock (reset to 0 when it joins): chunks of
+    ``record_interval`` until its kinetic energy is steady (tested from ``t_min`` on) or
+    ``t_max``, then ``record_duration`` of snapshots, coarse-grained. A member whose error
+    bits are set leaves at once (status ``failed: ...``). ``on_result(k, result)`` is called
+    as each member ``k`` finishes (results as :func:`run_batch`'s, plus ``"wall_time"``: the
+    member's share of the batch's wall time while it held its slot). Returns the results in
+    member order.
 
     Slots whose member has finished while the queue is empty keep stepping a stale copy until
     the last member is done (their results are ignored). ``slots`` is rounded up to a multiple
@@ -416,17 +418,22 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
     if ndev > 1:
         slots = int(math.ceil(slots / ndev) * ndev)
     params_all = engine.params(values[:, 0], values[:, 1], values[:, 2])
-    if starts is None:
-        starts = [engine.start] * n_members
+
+    def start_of(k):
+        s = starts(k) if callable(starts) else (None if starts is None else starts[k])
+        return engine.start if s is None else s
+
     chunk = max(1, int(round(spec.record_interval / cfg.dt)))
     n_frames = max(1, int(round(spec.record_duration / spec.record_interval)))
     queue = list(range(n_members))
     first = [queue.pop(0) if queue else n_members - 1 for _ in range(slots)]
-    states = engine.adopt([starts[k] for k in first])
+    real = first[:min(slots, n_members)]
+    init = [start_of(k) for k in real]
+    states = engine.adopt(init + [init[-1]] * (slots - len(real)))  # padding: a stale copy
     states = states._replace(time=jnp.zeros_like(states.time),
                              step=jnp.zeros_like(states.step))
     params = jax.tree_util.tree_map(lambda v: v[np.asarray(first)], params_all)
-    slot_member = list(first[:min(slots, n_members)]) + [None] * max(0, slots - n_members)
+    slot_member = list(real) + [None] * (slots - len(real))
     t_join = _time.perf_counter()
     book = {k: {"times": [], "series": [], "frames": [], "steady": None, "joined": t_join}
             for k in first}
@@ -452,7 +459,7 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
     def join(m, k):
         """Member k takes slot m (its state conformed to the batch's neighbour list)."""
         nonlocal states, params
-        new = _conform(engine, starts[k], states.neighbors, m)
+        new = _conform(engine, start_of(k), states.neighbors, m)
         new = new._replace(time=jnp.zeros_like(new.time), step=jnp.zeros_like(new.step))
         states = jax.tree_util.tree_map(lambda b, x: b.at[m].set(x), states, new)
         params = jax.tree_util.tree_map(lambda b, x: b.at[m].set(x[k]), params, params_all)
@@ -714,7 +721,7 @@ def _remote_batches(sw: SweepSpec, column: Column, batches: list, scheduler):
 
 def run_sweep(sw: SweepSpec, out=None, column: Column | None = None, devices=None,
               progress: bool = False, max_batches: int | None = None, scheduler=None,
-              warm_start: bool = False) -> xr.Dataset:
+              warm_start: bool = False, queue: bool = True) -> xr.Dataset:
     """Run every pending member of ``sw``; with ``out`` the file is rewritten after each batch
     and an existing file of the same sweep is resumed. ``max_batches`` stops early (tests).
 
@@ -729,7 +736,15 @@ def run_sweep(sw: SweepSpec, out=None, column: Column | None = None, devices=Non
     the common start, which shortens transients between neighbouring members. This *changes
     the start condition*: flows with hysteresis (plug or sheared depending on how they start)
     can settle elsewhere, so it is off by default; ``warm_from`` records each member's source.
-    In-process only."""
+    In-process only.
+
+    ``queue`` (in-process; the default): the ``batch_size`` slots are fed as a work queue
+    (:func:`run_queue`): each member is recorded after its own steady state and its slot goes
+    to the next member, and the file is rewritten as each member finishes; a warm-started
+    member starts from the nearest member finished when it takes its slot. ``queue=False``:
+    fixed batches (:func:`run_batch`), each running until its slowest member is steady, the
+    file rewritten after each batch (what the Dask path does). With the queue,
+    ``max_batches`` limits the members to ``max_batches`` x ``batch_size``."""
     from .io import write_dataset
 
     if warm_start and scheduler is not None:
@@ -782,21 +797,54 @@ def run_sweep(sw: SweepSpec, out=None, column: Column | None = None, devices=Non
                     done_states[ix] = res["state"]
             yield members, results
 
-    source = local() if scheduler is None else _remote_batches(sw, column, batches, scheduler)
     wall0 = _time.perf_counter()
+
+    def absorb(members, results):
+        nonlocal wall0
+        for ix, res in zip(members, results, strict=True):
+            _fill(ds, ix, res)
+            ds["warm_from"].values[ix] = res.get("warm_from", "")
+        ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
+            _time.perf_counter() - wall0)
+        wall0 = _time.perf_counter()
+        ds.attrs["neighbor_reallocations"] = int(engine.reallocations)
+        if out is not None:
+            write_dataset(sweep_to_dataset(ds), out)
+        if bar is not None:
+            bar.update(len(members))
+
+    ds.attrs["batching"] = "queue" if scheduler is None and queue else "fixed"
     try:
-        for members, results in source:
-            for ix, res in zip(members, results, strict=True):
-                _fill(ds, ix, res)
-                ds["warm_from"].values[ix] = res.get("warm_from", "")
-            ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
-                _time.perf_counter() - wall0)
-            wall0 = _time.perf_counter()
-            ds.attrs["neighbor_reallocations"] = int(engine.reallocations)
-            if out is not None:
-                write_dataset(sweep_to_dataset(ds), out)
-            if bar is not None:
-                bar.update(len(members))
+        if scheduler is None and queue:
+            members = [ix for b in batches for ix in b]
+            sources: dict = {}
+
+            def start_for(k):
+                if not (warm_start and done_states):
+                    return None
+                jx = sources[k] = _nearest_done(sw, members[k], done_states)
+                return done_states[jx]
+
+            def on_result(k, res):
+                if k in sources:
+                    res["warm_from"] = "{:g}, {:g}, {:g}".format(*_member_values(sw, sources[k]))
+                if warm_start and not res["error_code"]:
+                    done_states[members[k]] = res["state"]
+                absorb([members[k]], [res])
+
+            def tick(done, total, t):
+                if bar is not None:
+                    bar.set_postfix_str(f"latest member at t={t:.2f} s")
+
+            if members:
+                run_queue(engine, np.array([_member_values(sw, ix) for ix in members]),
+                          starts=start_for, slots=_batch_size(sw, len(engine.devices)),
+                          progress=tick, on_result=on_result)
+        else:
+            source = (local() if scheduler is None
+                      else _remote_batches(sw, column, batches, scheduler))
+            for members, results in source:
+                absorb(members, results)
     finally:
         if bar is not None:
             bar.close()

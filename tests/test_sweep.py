@@ -103,10 +103,10 @@ def _cli(tmp_path, monkeypatch, *extra):
 def test_sweep_command_writes_the_dataset_and_resumes_without_redoing(tmp_path, monkeypatch):
     from snowjax.io import read_dataset
 
-    calls = []
-    real = sweep_mod.run_batch
-    monkeypatch.setattr(sweep_mod, "run_batch",
-                        lambda *a, **k: calls.append(int(a[2])) or real(*a, **k))
+    calls = []  # members given to the work queue per call
+    real = sweep_mod.run_queue
+    monkeypatch.setattr(sweep_mod, "run_queue",
+                        lambda *a, **k: calls.append(len(a[1])) or real(*a, **k))
     res = _cli(tmp_path, monkeypatch, "--max-batches", "1")  # "interrupted" after one batch
     assert res.exit_code == 0, res.output
     assert "2/4 members done" in res.output
@@ -117,7 +117,7 @@ def test_sweep_command_writes_the_dataset_and_resumes_without_redoing(tmp_path, 
     assert list(st.ravel()) == ["not-steady", "not-steady", "pending", "pending"]
     assert np.all(np.isnan(first["velocity"].values[1]))
 
-    res = _cli(tmp_path, monkeypatch)  # resume: only the pending batch runs
+    res = _cli(tmp_path, monkeypatch)  # resume: only the pending members run
     assert res.exit_code == 0, res.output
     assert calls == [2, 2]
     ds = read_dataset(tmp_path / "sweep.nc")
@@ -186,17 +186,32 @@ def test_sweep_spec_rejects_bad_grids():
         SweepSpec((1.0,), (1.0,), (1.5,), base=BASE)
 
 
+@pytest.mark.parametrize("queue", [False, True], ids=["fixed-batches", "queue"])
 def test_points_run_only_the_listed_members_and_warm_starts_come_from_the_nearest(
-        column, monkeypatch):
+        column, monkeypatch, queue):
     base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
     sw = SweepSpec.from_points([(0.3, 1.0, 0.3), (3.0, 1.0, 0.5), (3.0, 0.3, 0.5)], base=base,
                                batch_size=1)
     assert sw.shape == (2, 2, 2) and len(sw.members()) == 3
     starts = []
-    real = sweep_mod.run_batch
-    monkeypatch.setattr(sweep_mod, "run_batch",
-                        lambda *a, **k: starts.append(k.get("start")) or real(*a, **k))
-    ds = sweep_mod.run_sweep(sw, column=column, warm_start=True)
+    if queue:  # the start each member took its slot with (None: the common start)
+        real_q = sweep_mod.run_queue
+
+        def spy(engine, values, starts=None, **k):
+            def record(i):
+                s = starts(i)
+                recorded.append(None if s is None else sweep_mod._stack([s]))
+                return s
+            return real_q(engine, values, starts=record, **k)
+
+        recorded = starts
+        monkeypatch.setattr(sweep_mod, "run_queue", spy)
+    else:
+        real = sweep_mod.run_batch
+        monkeypatch.setattr(sweep_mod, "run_batch",
+                            lambda *a, **k: starts.append(k.get("start")) or real(*a, **k))
+    ds = sweep_mod.run_sweep(sw, column=column, warm_start=True, queue=queue)
+    assert ds.attrs["batching"] == ("queue" if queue else "fixed")
     st = ds["status"].sel(mu_g=0.5).values
     assert ds["status"].sel(eta_a=0.3, eta_f=1.0, mu_g=0.3).item() == "not-steady"
     assert sum(s == "not-requested" for s in ds["status"].values.ravel()) == 5
@@ -212,8 +227,10 @@ def test_points_run_only_the_listed_members_and_warm_starts_come_from_the_neares
     assert float(np.asarray(starts[1].time)[0]) > 0.0
     assert not np.allclose(np.asarray(starts[1].position)[0], np.asarray(column.position))
     # all members share the common start without warm starts
-    cold = sweep_mod.run_sweep(sw, column=column)
+    cold = sweep_mod.run_sweep(sw, column=column, queue=queue)
     assert all(s == "" for s in cold["warm_from"].values.ravel())
+    assert not np.allclose(cold["final_mean_velocity"].sel(mu_g=0.5).values[1],
+                           ds["final_mean_velocity"].sel(mu_g=0.5).values[1])
     with pytest.raises(ValueError, match="in-process"):
         sweep_mod.run_sweep(sw, column=column, warm_start=True, scheduler="tcp://127.0.0.1:1")
 
