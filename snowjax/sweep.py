@@ -23,17 +23,21 @@ reallocates one larger list for the whole batch (all members must share its PyTr
 is allocated once, from the member with the most pairs, and the others are rebuilt from it) and
 the chunk is redone from its start, as :class:`snowjax.rollout.Runner` does for one run.
 
-Procedure per batch (as :func:`snowjax.run.run`): chunks of ``record_interval`` until every live
-member's kinetic energy is steady (:func:`snowjax.rollout.steady_state`) or ``t_max``, then
-``record_duration`` of snapshots coarse-grained per member with
-:func:`snowjax.run.coarse_grain_frames` on the common height grid ``k 2 r_bar``.
+Procedure per member (as :func:`snowjax.run.run`): chunks of ``record_interval`` until its
+kinetic energy is steady (:func:`snowjax.rollout.steady_state`) or ``t_max``, then
+``record_duration`` of snapshots coarse-grained with :func:`snowjax.run.coarse_grain_frames` on
+the common height grid ``k 2 r_bar``. In-process sweeps feed the ``batch_size`` slots as a work
+queue (:func:`run_queue`): a member that is done leaves its slot to the next one, so members that
+stop early do not wait for the slowest. Fixed batches (:func:`run_batch`, ``queue=False``,
+``--fixed-batches``, and every Dask task) run until all their members are steady and record them
+together.
 
 Output (:func:`sweep_to_dataset`): dimensions ``eta_a, eta_f, mu_g, height``; the profile variables
 of :mod:`snowjax.io` on all four; per member ``status`` ("pending", "complete", "not-steady",
 "failed: ..."), ``error_code``, ``steady_time``, ``flow_height``, ``final_kinetic_energy``,
-``final_mean_velocity``, ``final_bond_count``, ``steps``. The file is rewritten atomically after
-every batch, so an interrupted sweep resumes (:func:`run_sweep` with the same ``out``) without
-redoing finished members.
+``final_mean_velocity``, ``final_bond_count``, ``steps``. The file is rewritten atomically as
+members (queue) or batches (fixed) finish, so an interrupted sweep resumes (:func:`run_sweep`
+with the same ``out``) without redoing finished members.
 """
 
 from __future__ import annotations
