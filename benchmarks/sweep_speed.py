@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
@@ -31,9 +30,9 @@ def main(argv=None):
     ap.add_argument("--height", type=float, default=2.5)
     ap.add_argument("--cpu-devices", type=int, default=2)
     a = ap.parse_args(argv)
-    if a.cpu_devices > 0:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   f" --xla_force_host_platform_device_count={a.cpu_devices}")
+    from snowjax.cli import host_devices
+
+    host_devices(a.cpu_devices)  # before JAX's backend starts
     import jax
     import jax.numpy as jnp
     import numpy as np

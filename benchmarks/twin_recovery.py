@@ -34,11 +34,10 @@ def main(argv=None):
     ap.add_argument("--protocol", default="2.0,0.5", help="spin-up, average [s]")
     ap.add_argument("--cpu-devices", type=int, default=2)
     a = ap.parse_args(argv)
-    import os
 
-    if a.cpu_devices > 0:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   f" --xla_force_host_platform_device_count={a.cpu_devices}")
+    from snowjax.cli import host_devices
+
+    host_devices(a.cpu_devices)  # before JAX's backend starts
     from inversion.fit import fit, synthetic_profile
     from snowjax.cli import fit_settings
     from snowjax.setup import build_column

@@ -12,28 +12,34 @@ Lower level: ``simulator(system, config, rule) -> (init_fn, step_fn, ...)`` with
 
 __version__ = "0.1.0"
 
-from .io import read_dataset, result_to_dataset, write_dataset  # noqa: E402
-from .params import (  # noqa: E402
-    Config,
-    LinearRamp,
-    ParameterError,
-    Params,
-    cohesion_from_eta,
-    eta_from_cohesion,
-    reference_stress,
-)
-from .rollout import Runner, SimulationError, steady_state  # noqa: E402
-from .rules import ExactRule, SmoothRule, make_rule  # noqa: E402
-from .run import RunResult, RunSpec, run  # noqa: E402
-from .scenarios import SCENARIOS, get_scenario  # noqa: E402
-from .setup import Start, build_column  # noqa: E402
-from .state import ContactHistory, ErrorCode, State, System  # noqa: E402
-from .step import simulator  # noqa: E402
+import importlib
 
-__all__ = [
-    "__version__", "Config", "Params", "LinearRamp", "ParameterError", "cohesion_from_eta",
-    "eta_from_cohesion", "reference_stress", "Runner", "SimulationError", "steady_state",
-    "ExactRule", "SmoothRule", "make_rule", "RunResult", "RunSpec", "run", "SCENARIOS",
-    "get_scenario", "Start", "build_column", "ContactHistory", "ErrorCode", "State", "System",
-    "simulator", "read_dataset", "result_to_dataset", "write_dataset",
-]
+# Lazy re-exports (PEP 562): ``import snowjax`` (and so ``snowjax.cli``) must not import jax_md,
+# whose import starts JAX's backend; the command line sets the host device count
+# (``--cpu-devices``, XLA_FLAGS) first, which only takes effect before the backend starts.
+_EXPORTS = {
+    "read_dataset": "io", "result_to_dataset": "io", "write_dataset": "io",
+    "Config": "params", "LinearRamp": "params", "ParameterError": "params", "Params": "params",
+    "cohesion_from_eta": "params", "eta_from_cohesion": "params", "reference_stress": "params",
+    "Runner": "rollout", "SimulationError": "rollout", "steady_state": "rollout",
+    "ExactRule": "rules", "SmoothRule": "rules", "make_rule": "rules",
+    "RunResult": "run", "RunSpec": "run", "run": "run",
+    "SCENARIOS": "scenarios", "get_scenario": "scenarios",
+    "Start": "setup", "build_column": "setup",
+    "ContactHistory": "state", "ErrorCode": "state", "State": "state", "System": "state",
+    "simulator": "step",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'snowjax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

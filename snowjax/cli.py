@@ -27,7 +27,7 @@ def quick_spec(spec):
     return dataclasses.replace(spec, config=cfg, **QUICK_TIMES)
 
 
-def _host_devices(n: int) -> None:
+def host_devices(n: int) -> None:
     """Ask XLA for ``n`` host CPU devices (must precede the first use of the JAX backend)."""
     import os
 
@@ -186,7 +186,7 @@ def reproduce(
         _fail(f"--batch-size must be >= 1, got {batch_size}")
     if devices < 0:
         _fail(f"--cpu-devices must be >= 0, got {devices}")
-    _host_devices(devices)
+    host_devices(devices)
     from .reproduce import reproduce as run_all
 
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
@@ -251,7 +251,7 @@ def sweep(
     """Sweep eta_a x eta_f x mu_g on one packing, batched; writes one Dataset with dimensions
     (eta_a, eta_f, mu_g, height) and a per-member status, rewritten as members finish."""
 
-    _host_devices(devices)
+    host_devices(devices)
     from .params import ParameterError
     from .run import RunSpec
     from .setup import Start
@@ -353,7 +353,7 @@ def fit(
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
     *_std uncertainties and the profile's provenance to OUT, and a PNG of the fit."""
 
-    _host_devices(devices)
+    host_devices(devices)
     from inversion.fit import fit as run_fit
     from inversion.fit import plot_fit
     from inversion.profiles import DEFAULT_PROFILES, ProfileError, load_default, load_profile

@@ -258,3 +258,21 @@ def test_dask_cluster_of_two_worker_processes_gives_the_in_process_dataset(colum
     assert a["final_bond_count"].std() > 1.0  # four different members, not one copied
     with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
         sweep_mod.run_sweep(sw, column=column, scheduler="tcp://127.0.0.1:9")
+
+
+def test_importing_the_command_line_leaves_the_device_count_to_cpu_devices():
+    """``--cpu-devices`` works only if nothing started JAX's backend before the command ran:
+    importing ``snowjax`` / ``snowjax.cli`` must not (jax_md's import does, so it is lazy)."""
+    code = textwrap.dedent("""
+        import snowjax.cli
+        from jax._src import xla_bridge
+        started = bool(xla_bridge._backends)
+        snowjax.cli.host_devices(2)
+        import jax, snowjax.sweep
+        print(started, len(jax.devices()))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=dict(env, JAX_PLATFORMS="cpu"),
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "2"]
