@@ -21,7 +21,9 @@ It writes into DIR: ``<job>.nc`` for every job (the result Dataset of :mod:`snow
 final particle state as ``final_*`` variables, so figures and warm starts need nothing else),
 ``scenario_<n>.png`` (profiles, :func:`snowjax.plot.plot_result`) and
 ``scenario_<n>_particles.png`` (:func:`snowjax.plot.plot_particles`), ``fig7.png``, ``fig10.png``,
-``table.csv`` and ``table.md`` (see :data:`TABLE_COLUMNS`).
+``table.csv`` and ``table.md`` (see :data:`TABLE_COLUMNS`): one row per job of the mode, with
+status ``failed`` or ``not run`` (and the paper's values only) where the directory has no result
+for it yet, e.g. after ``--only``.
 
 Resuming: a job is skipped when ``<job>.nc`` exists, was written by the same job (same run
 specification and study settings, stored in ``reproduce_job``) and its run finished: status
@@ -701,12 +703,15 @@ def table_row(job: Job, ds, mode: Mode) -> dict:
     return row
 
 
-def failed_row(job: Job, error: str, mode: Mode) -> dict:
+def failed_row(job: Job, error: str | None, mode: Mode) -> dict:
+    """The paper's values of a job that failed (``error``) or was not run (None)."""
     row = {c: "" for c in TABLE_COLUMNS}
     p = job.paper
-    row.update(row=job.key, study=job.study, mode=mode.name, status="failed",
+    tail = "not run yet" if error is None else f"snowjax run failed: {error}"
+    row.update(row=job.key, study=job.study, mode=mode.name,
+               status="not run" if error is None else "failed",
                shape_paper=p.get("shape", ""), bond_fraction_paper=p.get("bond_fraction", ""),
-               paper_note=f"{p.get('note', '')} [snowjax run failed: {error}]")
+               paper_note=f"{p.get('note', '')} [{tail}]")
     for q in ("slip_velocity", "surface_velocity", "mean_velocity", "flow_height",
               "layer_height"):
         row[f"{q}_paper"] = "" if p.get(q) is None else p[q]
@@ -1014,8 +1019,7 @@ def reproduce(out, quick: bool = False, only: list[str] | None = None, progress:
                                           or not (out / "fig10.png").exists()):
         plot_fig10(results["fig10_transition"], results.get("scenario_1"), out, mode)
     rows = [table_row(j, results[j.key], mode) if j.key in results
-            else failed_row(j, failed[j.key], mode) for j in everything
-            if j.key in results or j.key in failed]
+            else failed_row(j, failed.get(j.key), mode) for j in everything]
     wall = _time.perf_counter() - wall0
     sim_wall = sum(float(ds.attrs.get("wall_time_s", 0.0)) for ds in results.values())
     write_table(rows, out, mode, wall, sim_wall)

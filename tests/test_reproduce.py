@@ -270,3 +270,17 @@ def test_cli_reproduce_rejects_a_bad_batch_size(tmp_path):
     res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path),
                                    "--batch-size", "0"])
     assert res.exit_code == 2 and "--batch-size must be >= 1" in res.output
+
+
+def test_the_table_lists_jobs_not_run_yet(tmp_path):
+    """``--only`` runs a subset; the table still has one row per job, the others 'not run'."""
+    mode = _tiny_mode()
+    R.reproduce(tmp_path, progress=False, log=lambda s: None, mode=mode, only=["fig7b_v3"])
+    with open(tmp_path / "table.csv") as f:
+        rows = {r["row"]: r for r in csv.DictReader(f)}
+    assert list(rows) == [j.key for j in R.jobs(mode)]
+    assert rows["fig7b_v3"]["status"] == "not-steady"
+    assert rows["scenario_1"]["status"] == "not run"
+    assert rows["scenario_1"]["surface_velocity_paper"] == "33"
+    assert rows["scenario_1"]["surface_velocity_snowjax"] == ""
+    assert "not run yet" in rows["scenario_1"]["paper_note"]
