@@ -80,12 +80,15 @@ H = 0.8 m, 47 kPa at 2.5 m) while the stresses of the start (rho V_ini^2 ~ 12 kP
 not; on 0.96 m x 1.6 m the slab already survives (57 % of its bonds after 7 s, two-layer). The
 short period hardly matters: scenario 1 on 0.96 m x 2.5 m gives slip / surface velocities of
 5.7 / 30.6 m/s at t = 42 s against 6.3 / 30.3 m/s on the paper's 3.2 m x 2.5 m, and 7.9 / 35.8 m/s
-at 110 s (paper: 7 / 33). Full mode (:data:`FULL`) is the paper's set-up (3.2 m x 2.5 m, about
-1330 disks) and times; at about 1.3 ms per step on 2 busy cores (measured) one run to steady
-state (100 to 150 s of flow) takes 30 to 40 minutes, the whole study an estimated 10 to 15 hours
-(not measured end to end). Seen on 0.96 m x 2.5 m with seed 0: scenario 7 (an all-bonded plug
-at 10 m/s) failed with a runaway overlap (> 0.9 r_min) at t = 6.0 s; with seed 1 it ran. Such a
-job is recorded as failed (see Resuming), not hidden.
+at 110 s (paper: 7 / 33).
+
+Full mode (:data:`FULL`) is the paper's set-up (3.2 m x 2.5 m, 1329 disks) and times. Measured
+on 2 cores shared with 2-4 other processes (``docs/REPRODUCE.md``): the seven scenarios (steady
+at 36 to 100 s of flow) 98 min in all (290 to 1324 s each), the transition 10 min, the four
+decays as one batch 56 min; Fig 7a (16 members) is an estimated 70 to 100 min on an idle
+machine. Seen on 0.96 m x 2.5 m with seed 0: scenario 7 (an all-bonded plug at 10 m/s) failed
+with a runaway overlap (> 0.9 r_min) at t = 6.0 s; with seed 1 it ran. Such a job is recorded
+as failed (see Resuming), not hidden.
 
 Scenario 2 against scenario 1 (the paper: 5-25 against 7-33 m/s): in quick mode scenario 2 is
 slower because the packed column starts with most contacts bonded (F_c > F_a at rest) and these
