@@ -268,16 +268,33 @@ class Evaluator:
         self.n_data = int(dense_layer(profile)[1].shape[0])
         self.chunk = max(1, int(round(spec.record_interval / base.config.dt)))
 
+    def warm_states(self, ws, batch: int):
+        """``batch`` copies of the :class:`snowjax.run.WarmStart` ``ws`` (a steady flow of the
+        same column, e.g. a ``snowjax reproduce`` file's final state) as batched States."""
+        from snowjax.run import warm_state
+
+        eng = self.engine
+        one = warm_state(eng.sim, ws, eng.system, self.config, eng.start.neighbors)
+        return eng.adopt([one] * int(batch))
+
     def __call__(self, u, states=None, transient: float = 1.0, progress=None):
         """Losses [B] and profiles of members u [B, 3]; ``states``: batched States to start
         from (None: the spec's start). Returns (losses, profiles, final states, error codes)."""
         from snowjax.run import coarse_grain_frames
 
         eng = self.engine
+        u = np.asarray(u, float)
+        b = u.shape[0]
+        st = eng.init(b) if states is None else states
+        # pad the batch to a multiple of the device count (repeats of the last member, dropped
+        # below), so that an odd curvature batch is still split over all devices
+        pad = (-b) % len(eng.devices)
+        if pad:
+            u = np.concatenate([u, np.repeat(u[-1:], pad, 0)])
+            st = jax.tree_util.tree_map(
+                lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), st)
         theta = to_physical(u, self.spec.mu_bounds)
         params = eng.params(theta[:, 0], theta[:, 1], theta[:, 2])
-        b = theta.shape[0]
-        st = eng.init(b) if states is None else states
         n_tr = int(round(transient / self.spec.record_interval))
         n_av = max(2, int(round(self.spec.average / self.spec.record_interval)))
         for k in range(n_tr):
@@ -290,6 +307,8 @@ class Evaluator:
             frames.append(eng.snapshots(st, params))
             if progress is not None:
                 progress(n_tr + k + 1, n_tr + n_av)
+        if pad:
+            st = jax.tree_util.tree_map(lambda x: x[:b], st)
         err = np.asarray(st.error)
         losses, profiles = np.full(b, np.nan), []
         for m in range(b):
@@ -383,9 +402,15 @@ def _load_opt_state(ds: xr.Dataset, template):
 # -- the fit -------------------------------------------------------------------------------
 
 def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, column=None,
-        progress: bool = False, log: Callable[[str], None] | None = None) -> xr.Dataset:
+        progress: bool = False, log: Callable[[str], None] | None = None,
+        initial=None, initial_source: str = "") -> xr.Dataset:
     """Fit (eta_a, eta_f, mu_g) of ``base`` (a :class:`snowjax.run.RunSpec`, smooth rule) to
-    ``profile``. With ``out`` the Dataset is rewritten after each iteration and resumed from."""
+    ``profile``. With ``out`` the Dataset is rewritten after each iteration and resumed from.
+
+    ``initial``: a :class:`snowjax.run.WarmStart` of the same column (e.g. the steady state of a
+    paper scenario near the expected optimum) that every member starts from instead of the
+    spec's cold start; the first iteration (and every cold iteration) still runs ``spinup``
+    seconds before averaging. ``initial_source`` names it in the result's attributes."""
     from snowjax.io import read_dataset, write_dataset
 
     if base.rule != "smooth":
@@ -399,8 +424,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ds, first = None, 0
     if out is not None and out.exists():
         ds = read_dataset(out)
-        if ds.attrs.get("snowjax_fit") != spec.to_json():
-            raise ValueError(f"{out} holds a different fit (settings differ); use another --out")
+        if ds.attrs.get("snowjax_fit") != spec.to_json() or (
+                ds.attrs.get("initial_state", "") != initial_source):
+            raise ValueError(f"{out} holds a different fit (settings or initial state differ); "
+                             "use another --out")
         first = int(ds.attrs["completed_iterations"])
         if first:
             u = jnp.asarray(json.loads(ds.attrs["next_u"]))
@@ -409,7 +436,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 return ds
     if ds is None:
         ds = _empty(spec, base, profile, spec.max_iter)
+        ds.attrs["initial_state"] = initial_source
     ev = Evaluator(profile, base, spec, column=column)
+    start_states = None if initial is None else ev.warm_states(initial, n_s * 2 * k_p)
     log = log or (lambda msg: None)
     rng = np.random.default_rng(spec.seed)
     eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3)) * spec.mask  # fixed: no noise
@@ -424,8 +453,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             plus = un[:, None, :] + spec.smoothing * eps
             minus = un[:, None, :] - spec.smoothing * eps
             members = np.concatenate([plus, minus], 1).reshape(n_s * 2 * k_p, 3)
-            transient = spec.spinup if states is None else spec.relax
-            losses, _, new_states, err = ev(members, states, transient)
+            if states is None:  # cold (or from ``initial``): the full spin-up
+                losses, _, new_states, err = ev(members, start_states, spec.spinup)
+            else:
+                losses, _, new_states, err = ev(members, states, spec.relax)
             states = new_states if spec.warm_start else None
             ds["sample_u"].values[it] = members
             ds["sample_loss"].values[it] = losses
@@ -474,7 +505,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 for s in range(n_s)))
             if done.all():
                 break
-        ds = _finish(ds, ev, spec, states, log)
+        ds = _finish(ds, ev, spec, states, log, initial)
         ds.attrs["status"] = "complete"
     except KeyboardInterrupt:
         ds.attrs["status"] = "interrupted"
@@ -486,7 +517,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     return ds
 
 
-def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dataset:
+def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
+            initial=None) -> xr.Dataset:
     """Best iterate, curvature batch, uncertainties, fitted profile."""
     n = int(ds.attrs["completed_iterations"])
     loss = ds["loss"].values[:n]
@@ -507,7 +539,10 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log) -> xr.Dat
         per = 2 * spec.pairs
         slots = [s_best * per + (k % per) for k in range(members.shape[0])]
         st = jax.tree_util.tree_map(lambda x: x[np.asarray(slots)], states)
-    losses, profiles, _, err = ev(members, st, spec.relax if st is not None else spec.spinup)
+        losses, profiles, _, err = ev(members, st, spec.relax)
+    else:
+        st = None if initial is None else ev.warm_states(initial, members.shape[0])
+        losses, profiles, _, err = ev(members, st, spec.spinup)
     # the quadratic is fitted to the curvature batch and to every member the optimiser ran
     # within radius R of u* (R = 2 max(h, s), free coordinates): the misfit is noisy, and
     # the many samples along the path fix its bowl much better than 2C+1 local ones

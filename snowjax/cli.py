@@ -349,6 +349,13 @@ def fit(
     height_mode: str = typer.Option("absolute", "--height-mode", help="absolute | normalised"),
     devices: int = typer.Option(2, "--cpu-devices", help="split each batch over this many host "
                                 "CPU devices (0: as configured by XLA_FLAGS)"),
+    warm_from: Path = typer.Option(None, "--warm-from", help="start every member from the final "
+                                   "state in this result file (e.g. a `snowjax reproduce` "
+                                   "scenario of the same column and seed) instead of the cold "
+                                   "start"),
+    spinup: float = typer.Option(None, "--spinup", help="seconds run before the first average "
+                                 "(default: 60 s full, 2 s quick)"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
     *_std uncertainties and the profile's provenance to OUT, and a PNG of the fit."""
@@ -367,7 +374,8 @@ def fit(
         changes = {"height_mode": height_mode}
         if starts is not None:
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
-        for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing)):
+        for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
+                        ("spinup", spinup)):
             if v is not None:
                 changes[name] = v
         spec = dataclasses.replace(spec, **changes)
@@ -376,7 +384,18 @@ def fit(
         typer.echo(f"fit: profile {prof.name or profile} ({prof.method}); {len(spec.starts)} "
                    f"starts x {2 * spec.pairs} members per iteration"
                    + (" [quick: short non-steady runs, not a physical fit]" if quick else ""))
-        ds = run_fit(prof, base, spec, out=out, log=typer.echo)
+        initial = None
+        if warm_from is not None:
+            from .io import read_dataset, warm_start_from_dataset
+
+            if not Path(warm_from).is_file():
+                _fail(f"--warm-from: no such file {warm_from}")
+            initial = warm_start_from_dataset(read_dataset(warm_from), str(warm_from))
+            typer.echo(f"fit: every member starts from the final state of {warm_from} "
+                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
+        ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
+                     progress=progress,
+                     initial_source=str(warm_from) if warm_from is not None else "")
     except (ProfileError, ParameterError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:

@@ -23,7 +23,7 @@ from .params import Config, Params
 from .setup import Start
 
 __all__ = ["result_to_dataset", "write_dataset", "read_dataset", "spec_from_dataset",
-           "spec_to_json", "spec_from_json"]
+           "spec_to_json", "spec_from_json", "add_final_state", "warm_start_from_dataset"]
 
 # name -> (units, long_name)
 PROFILE_VARS = {
@@ -171,3 +171,50 @@ def read_dataset(path) -> xr.Dataset:
 
 def spec_from_dataset(ds: xr.Dataset):
     return spec_from_json(ds.attrs["snowjax_spec"])
+
+
+def add_final_state(ds: xr.Dataset, ws, mobile) -> xr.Dataset:
+    """Store a :class:`snowjax.run.WarmStart` (and the mobile mask) as ``final_*`` variables, so
+    that the file can start later runs and fits (:func:`warm_start_from_dataset`)."""
+    h = ws.history
+    ds["final_position"] = (("particle", "xy"), np.asarray(ws.position, float),
+                            {"units": "m", "long_name": "final disk centres (x, y)"})
+    ds["final_velocity"] = (("particle", "xy"), np.asarray(ws.velocity, float),
+                            {"units": "m s-1", "long_name": "final disk velocities"})
+    ds["final_angular_velocity"] = ("particle", np.asarray(ws.angular_velocity, float),
+                                    {"units": "rad s-1", "long_name": "final spin"})
+    ds["final_radius"] = ("particle", np.asarray(ws.radius, float),
+                          {"units": "m", "long_name": "disk radius"})
+    ds["final_mobile"] = ("particle", np.asarray(mobile).astype(np.int8),
+                          {"units": "1", "long_name": "1 for flowing disks, 0 for ground"})
+    ds["final_pairs"] = (("side", "pair_slot"), np.asarray(ws.pairs).astype(np.int32),
+                         {"units": "1", "long_name": "neighbour-list pair slots (i < j; N empty)"})
+    for name, units in (("shear", "N"), ("bond", "1"), ("bond_normal", "N"),
+                        ("bond_shear", "N"), ("bond_moment", "N m")):
+        ds[f"final_{name}"] = ("pair_slot", np.asarray(getattr(h, name), float),
+                               {"units": units, "long_name": f"per-slot contact history {name}"})
+    ds.attrs["final_time_s"] = float(ws.time)
+    return ds
+
+
+FINAL_STATE_VARS = ("final_position", "final_velocity", "final_angular_velocity", "final_radius",
+                    "final_pairs", "final_shear", "final_bond", "final_bond_normal",
+                    "final_bond_shear", "final_bond_moment")
+
+
+def warm_start_from_dataset(ds: xr.Dataset, source: str = "the Dataset"):
+    """The final particle state stored in a result (the ``final_*`` variables that
+    ``snowjax reproduce`` writes) as a :class:`snowjax.run.WarmStart`."""
+    from .run import WarmStart
+    from .state import ContactHistory
+
+    missing = [v for v in FINAL_STATE_VARS if v not in ds] + (
+        [] if "final_time_s" in ds.attrs else ["attribute final_time_s"])
+    if missing:
+        raise ValueError(f"{source} holds no final particle state (missing {', '.join(missing)});"
+                         " the result files of `snowjax reproduce` hold one")
+    hist = ContactHistory(*(ds[f"final_{n}"].values for n in ContactHistory._fields))
+    return WarmStart(
+        position=ds["final_position"].values, velocity=ds["final_velocity"].values,
+        angular_velocity=ds["final_angular_velocity"].values, radius=ds["final_radius"].values,
+        pairs=ds["final_pairs"].values, history=hist, time=float(ds.attrs["final_time_s"]))

@@ -130,7 +130,6 @@ from .params import Config, LinearRamp, cohesion_from_eta
 from .run import RunSpec, WarmStart, snapshot
 from .scenarios import SCENARIOS
 from .setup import Start
-from .state import ContactHistory
 
 __all__ = [
     "Mode", "QUICK", "FULL", "Job", "jobs", "reproduce", "ProfileMetrics", "profile_metrics",
@@ -387,36 +386,6 @@ def job_done(path: Path, job: Job) -> bool:
             and ds.attrs.get("status") in ("complete", "not-steady"))
 
 
-def _add_final_state(ds, ws: WarmStart, mobile):
-    h = ws.history
-    ds["final_position"] = (("particle", "xy"), np.asarray(ws.position, float),
-                            {"units": "m", "long_name": "final disk centres (x, y)"})
-    ds["final_velocity"] = (("particle", "xy"), np.asarray(ws.velocity, float),
-                            {"units": "m s-1", "long_name": "final disk velocities"})
-    ds["final_angular_velocity"] = ("particle", np.asarray(ws.angular_velocity, float),
-                                    {"units": "rad s-1", "long_name": "final spin"})
-    ds["final_radius"] = ("particle", np.asarray(ws.radius, float),
-                          {"units": "m", "long_name": "disk radius"})
-    ds["final_mobile"] = ("particle", np.asarray(mobile).astype(np.int8),
-                          {"units": "1", "long_name": "1 for flowing disks, 0 for ground"})
-    ds["final_pairs"] = (("side", "pair_slot"), np.asarray(ws.pairs).astype(np.int32),
-                         {"units": "1", "long_name": "neighbour-list pair slots (i < j; N empty)"})
-    for name, units in (("shear", "N"), ("bond", "1"), ("bond_normal", "N"),
-                        ("bond_shear", "N"), ("bond_moment", "N m")):
-        ds[f"final_{name}"] = ("pair_slot", np.asarray(getattr(h, name), float),
-                               {"units": units, "long_name": f"per-slot contact history {name}"})
-    ds.attrs["final_time_s"] = float(ws.time)
-    return ds
-
-
-def _warm_start_from(ds) -> WarmStart:
-    hist = ContactHistory(*(ds[f"final_{n}"].values for n in ContactHistory._fields))
-    return WarmStart(
-        position=ds["final_position"].values, velocity=ds["final_velocity"].values,
-        angular_velocity=ds["final_angular_velocity"].values, radius=ds["final_radius"].values,
-        pairs=ds["final_pairs"].values, history=hist, time=float(ds.attrs["final_time_s"]))
-
-
 class _ProfileRecorder:
     """``on_chunk`` callback: a snapshot every chunk, a profile every ``window`` frames.
 
@@ -482,14 +451,20 @@ class _ProfileRecorder:
 
 def _run_job(job: Job, out: Path, progress: bool, mode: Mode):
     """Run one job and write its file; returns (dataset, interrupted)."""
-    from .io import read_dataset, result_to_dataset, write_dataset
+    from .io import (
+        add_final_state,
+        read_dataset,
+        result_to_dataset,
+        warm_start_from_dataset,
+        write_dataset,
+    )
     from .run import run
 
     kwargs: dict[str, Any] = {}
     recorder = None
     if job.depends is not None:
         src = read_dataset(out / f"{job.depends}.nc")
-        ws = _warm_start_from(src)
+        ws = warm_start_from_dataset(src)
         sigma_ref = float(src.attrs["sigma_ref_Pa"])
         start = _params_from_attrs(src)
         f_a, s_b = cohesion_from_eta(job.spec.eta_a, job.spec.eta_f, sigma_ref,
@@ -503,7 +478,7 @@ def _run_job(job: Job, out: Path, progress: bool, mode: Mode):
         kwargs["on_chunk"] = recorder
     result = run(job.spec, progress=progress, **kwargs)
     ds = result_to_dataset(result)
-    ds = _add_final_state(ds, result.final_state, result.final_mobile)
+    ds = add_final_state(ds, result.final_state, result.final_mobile)
     ds.attrs["reproduce_job"] = _job_json(job)
     ds.attrs["reproduce_mode"] = mode.name
     ds.attrs["reproduce_study"] = job.study
@@ -570,11 +545,7 @@ def _member_result(job: Job, engine, params, m: int, res: dict, wall: float):
         final_mobile=np.asarray(system.mobile), final_pairs=pairs,
         final_bond=np.asarray(st.history.bond), reallocations=engine.reallocations,
         frames=int(res["frames"]),
-        final_state=WarmStart(
-            position=np.asarray(st.position), velocity=np.asarray(st.velocity),
-            angular_velocity=np.asarray(st.angular_velocity), radius=np.asarray(system.radius),
-            pairs=pairs, history=ContactHistory(*(np.asarray(h) for h in st.history)),
-            time=float(st.time)))
+        final_state=WarmStart.of(st, system.radius))
 
 
 def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, slots: int,
@@ -583,7 +554,7 @@ def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, slots:
     queue (:func:`snowjax.sweep.run_queue`); ``emit(job, dataset or None, error or None)`` is
     called as each member finishes, after its file is written. A member that fails (its error
     bits set) does not stop the others."""
-    from .io import read_dataset, result_to_dataset, write_dataset
+    from .io import add_final_state, read_dataset, result_to_dataset, write_dataset
     from .run import _engine
     from .sweep import BatchEngine, run_queue
 
@@ -610,7 +581,7 @@ def _run_batched(group: list[Job], out: Path, mode: Mode, progress: bool, slots:
             return
         result = _member_result(job, engine, params, k, res, res["wall_time"])
         ds = result_to_dataset(result)
-        ds = _add_final_state(ds, result.final_state, result.final_mobile)
+        ds = add_final_state(ds, result.final_state, result.final_mobile)
         ds.attrs["reproduce_job"] = _job_json(job)
         ds.attrs["reproduce_mode"] = mode.name
         ds.attrs["reproduce_study"] = job.study

@@ -106,6 +106,15 @@ class WarmStart(NamedTuple):
     history: ContactHistory
     time: float
 
+    @classmethod
+    def of(cls, state, radius) -> WarmStart:
+        """The host copy of a simulator State (one member) of a column with disk ``radius``."""
+        return cls(position=np.asarray(state.position), velocity=np.asarray(state.velocity),
+                   angular_velocity=np.asarray(state.angular_velocity),
+                   radius=np.asarray(radius), pairs=np.asarray(state.neighbors.idx),
+                   history=ContactHistory(*(np.asarray(h) for h in state.history)),
+                   time=float(state.time))
+
 
 class ChunkEvent(NamedTuple):
     """What ``run(..., on_chunk=f)`` passes to ``f`` after every chunk."""
@@ -245,7 +254,7 @@ def _engine(cfg: Config, seed: int, rule_name: str, width: float) -> _Engine:
     return _Engine(column, sim, rule, {}, snap, nbrs)
 
 
-def _warm_state(sim, ws: WarmStart, system, cfg: Config, engine_neighbors):
+def warm_state(sim, ws: WarmStart, system, cfg: Config, engine_neighbors):
     """A State on ``sim`` holding the warm start (history remapped onto a fresh list)."""
     radius = np.asarray(system.radius)
     if np.shape(ws.radius) != radius.shape or not np.allclose(ws.radius, radius):
@@ -282,7 +291,7 @@ def run(spec: RunSpec, progress: bool = True, *, schedule=None,
     params, sigma_ref = make_params(spec, total_mass)
     check_time_step(cfg, params)
     if warm_start is not None:
-        state = _warm_state(sim, warm_start, system, cfg, engine.neighbors)
+        state = warm_state(sim, warm_start, system, cfg, engine.neighbors)
     else:
         vel = initial_velocity(column.position, np.asarray(system.mobile), spec.start, cfg)
         state = sim.init_fn(column.position, vel, neighbors=engine.neighbors)
@@ -370,10 +379,5 @@ def run(spec: RunSpec, progress: bool = True, *, schedule=None,
         final_mobile=np.asarray(system.mobile), final_pairs=np.asarray(st.neighbors.idx),
         final_bond=np.asarray(st.history.bond), reallocations=runner.reallocations,
         frames=len(frames),
-        final_state=WarmStart(
-            position=np.asarray(st.position), velocity=np.asarray(st.velocity),
-            angular_velocity=np.asarray(st.angular_velocity),
-            radius=np.asarray(system.radius), pairs=np.asarray(st.neighbors.idx),
-            history=ContactHistory(*(np.asarray(h) for h in st.history)),
-            time=float(st.time)),
+        final_state=WarmStart.of(st, system.radius),
     )

@@ -274,15 +274,10 @@ class BatchEngine:
             nb = builder.allocate(jnp.asarray(pos[m]), extra_capacity=self.extra_capacity)
             if nb.idx.shape[1] > best_cap:
                 best, best_cap = nb, nb.idx.shape[1]
-        n = pos.shape[1]
 
         def one(s):
-            nbrs = builder.rebuild(s.position, best)
-            hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
-            return s._replace(neighbors=nbrs, history=hist,
-                              displacement=jnp.zeros_like(s.displacement),
-                              band=builder.bands(s.position),
-                              error=(s.error & ~ErrorCode.NEIGHBOR_OVERFLOW).astype(jnp.int32))
+            s = _rebuild_onto(builder, s, best)
+            return s._replace(error=(s.error & ~ErrorCode.NEIGHBOR_OVERFLOW).astype(jnp.int32))
 
         return jax.jit(jax.vmap(one))(states)
 
@@ -292,18 +287,10 @@ class BatchEngine:
         caps = [int(np.shape(s.neighbors.idx)[1]) for s in states]
         big = states[int(np.argmax(caps))]
         template = jax.tree_util.tree_map(jnp.asarray, big.neighbors)
-        n = int(np.shape(big.position)[0])
-        builder = self.sim.builder
         out = []
         for s, cap in zip(states, caps, strict=True):
             s = jax.tree_util.tree_map(jnp.asarray, s)
-            if cap != max(caps):
-                nbrs = builder.rebuild(s.position, template)
-                hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
-                s = s._replace(neighbors=nbrs, history=hist,
-                               displacement=jnp.zeros_like(s.displacement),
-                               band=builder.bands(s.position))
-            out.append(s)
+            out.append(s if cap == max(caps) else _rebuild_onto(self.sim.builder, s, template))
         return _stack(out)
 
     def run_chunk(self, states, params, n_steps: int, max_reallocations: int = 8):
@@ -517,11 +504,17 @@ def _conform(engine: BatchEngine, state, template, m: int):
     if jax.tree_util.tree_structure(s.neighbors) == jax.tree_util.tree_structure(one) and (
             np.shape(s.neighbors.idx) == np.shape(one.idx)):
         return s
+    return _rebuild_onto(engine.sim.builder, s, one)
+
+
+def _rebuild_onto(builder, s, template):
+    """State ``s`` on a neighbour list built like ``template`` (its capacity and static
+    metadata), with the contact history remapped onto the new pair slots."""
     n = int(np.shape(s.position)[0])
-    nbrs = engine.sim.builder.rebuild(s.position, one)
+    nbrs = builder.rebuild(s.position, template)
     hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
     return s._replace(neighbors=nbrs, history=hist, displacement=jnp.zeros_like(s.displacement),
-                      band=engine.sim.builder.bands(s.position))
+                      band=builder.bands(s.position))
 
 
 # -- Dataset --------------------------------------------------------------------------------

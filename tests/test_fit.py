@@ -211,13 +211,149 @@ def test_plot_command_draws_a_fit_file(twin, tmp_path):
     (["front", "--height-mode", "sideways"], "--height-mode must be"),
     (["front", "--starts", "1,1"], "a start is (eta_a, eta_f, mu_g)"),
     (["front", "--starts", "1,1,1.5"], "strictly inside mu_bounds"),
+    (["front", "--warm-from", "no_such_state.nc"], "--warm-from: no such file"),
+    (["front", "--warm-from", "{profile_nc}"], "holds no final particle state"),
 ])
 def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
+    import xarray as xr
     from typer.testing import CliRunner
 
     from snowjax.cli import app
 
+    profile_nc = tmp_path / "not_a_state.nc"  # a netCDF file, but without final_* variables
+    xr.Dataset({"velocity": ("height", np.zeros(3))}).to_netcdf(profile_nc)
+    args = [a.format(profile_nc=profile_nc) for a in args]
     res = CliRunner().invoke(app, ["fit", *args, "--out", str(tmp_path / "f.nc"), "--quick",
                                    "--cpu-devices", "0"])
     assert res.exit_code == 2, res.output
     assert match in res.output
+
+
+# -- starting a fit from a stored steady state ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def flowing_state(tmp_path_factory):
+    """A quick-column flow run for 0.4 s (float64, smooth rule), stored in a file the way
+    ``snowjax reproduce`` stores its final states, and read back."""
+    import xarray as xr
+
+    from snowjax.cli import fit_settings
+    from snowjax.io import add_final_state, read_dataset, warm_start_from_dataset, write_dataset
+    from snowjax.run import run
+
+    base, spec = fit_settings(quick=True)
+    base = dataclasses.replace(base, config=base.config.replace(dtype="float64"), t_min=0.3,
+                               t_max=0.3, record_interval=0.05, record_duration=0.1)
+    first = run(base, progress=False)
+    path = tmp_path_factory.mktemp("warm") / "state.nc"
+    write_dataset(add_final_state(xr.Dataset(), first.final_state, first.final_mobile), path)
+    return base, spec, warm_start_from_dataset(read_dataset(path), str(path)), path
+
+
+def test_fit_members_started_from_a_stored_state_continue_that_flow(flowing_state):
+    """The fit's batch members, started from a file's final state, follow the same trajectory
+    as ``run(..., warm_start=...)`` from that state: positions, velocities and the contact
+    history round-trip through netCDF and the batch start."""
+    from inversion.fit import Evaluator
+    from inversion.profiles import load_default
+    from snowjax.run import run
+
+    base, spec, ws, _ = flowing_state
+    # 400 steps: longer, the flow's chaos amplifies the batch's different rounding (1e-15 m
+    # after 400 steps, 1e-4 m after 2000)
+    short = dataclasses.replace(base, t_min=0.02, t_max=0.02, record_interval=0.01,
+                                record_duration=0.02)
+    ref = run(short, progress=False, warm_start=ws)
+    n_steps = int(round((ref.final_state.time - ws.time) / base.config.dt))
+    assert n_steps == 400
+    ev = Evaluator(load_default("front"), base, spec)
+    eng = ev.engine
+    states = ev.warm_states(ws, 2)
+    params = eng.params(np.full(2, base.eta_a), np.full(2, base.eta_f),
+                        np.full(2, base.ground_friction))
+    states, _ = eng.run_chunk(states, params, n_steps)
+    for m in range(2):
+        np.testing.assert_allclose(np.asarray(states.position[m]), ref.final_state.position,
+                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(states.velocity[m]), ref.final_state.velocity,
+                                   rtol=0, atol=1e-9)
+
+
+def test_fit_from_a_stored_state_starts_in_that_flow_and_records_it(flowing_state, tmp_path):
+    """With ``initial`` and no spin-up, the fit's profiles come from the given state: the
+    stored packing sent downslope at 3 m/s gives a profile near 3 m/s after the 0.1 s average,
+    not the cold start's 1 m/s. The file names its initial state, and resuming it without that
+    state is refused."""
+    from inversion.profiles import load_default
+    from snowjax.io import read_dataset
+
+    base, spec, ws, path = flowing_state
+    mobile = read_dataset(path)["final_mobile"].values.astype(bool)
+    fast = ws._replace(velocity=np.where(mobile[:, None], [3.0, 0.0], 0.0))
+    spec = dataclasses.replace(spec, starts=((0.1, 10.0, 0.5),), pairs=1, max_iter=1, spinup=0.0,
+                               free=("mu_g",), relax=0.05, average=0.1, record_interval=0.05,
+                               curvature_pairs=1)
+    out = tmp_path / "fit.nc"
+    prof = load_default("front")
+    ds = fit(prof, base, spec, out=out, initial=fast, initial_source="fast.nc", progress=True)
+    assert ds.attrs["initial_state"] == "fast.nc"
+    y, v = ds["fit_height"].values, ds["fit_velocity"].values
+    inside = (y > 0.1) & (y < 0.5 * float(ds["fit_flow_height"])) & np.isfinite(v)
+    assert inside.any()
+    assert 2.3 < float(np.mean(v[inside])) < 3.3, v[inside]
+    with pytest.raises(ValueError, match="initial state differ"):
+        fit(prof, base, spec, out=out)
+
+
+def test_a_file_without_a_final_state_is_refused_clearly(tmp_path):
+    import xarray as xr
+
+    from snowjax.io import warm_start_from_dataset
+
+    with pytest.raises(ValueError, match="holds no final particle state.*final_position"):
+        warm_start_from_dataset(xr.Dataset({"velocity": ("height", np.zeros(3))}), "x.nc")
+
+
+ODD_BATCH = """
+import dataclasses, json
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from inversion.fit import Evaluator, to_unconstrained
+from inversion.profiles import load_default
+from snowjax.cli import fit_settings
+from snowjax.setup import build_column
+from snowjax.sweep import BatchEngine
+base, spec = fit_settings(quick=True)
+base = dataclasses.replace(base, config=base.config.replace(dtype="float64"))
+spec = dataclasses.replace(spec, average=0.02, record_interval=0.01)
+col = build_column(base.config, base.seed)
+u = to_unconstrained(np.array([[0.5, 2.0, 0.3], [2.0, 0.5, 0.6], [1.0, 1.0, 0.45]]))
+ev = Evaluator(load_default("front"), base, spec, column=col)
+two, _, st, _ = ev(u, transient=0.0)
+ev.engine = BatchEngine(col, base, devices=jax.devices()[:1])
+one, _, _, _ = ev(u, transient=0.0)
+print(json.dumps({"devices": len(jax.devices()), "two": two.tolist(), "one": one.tolist(),
+                  "batch": int(st.position.shape[0])}))
+"""
+
+
+def test_an_odd_batch_is_padded_over_two_devices_and_gives_the_one_device_losses():
+    """The curvature batch has 2C + 1 members: the evaluator pads it to a multiple of the
+    device count (so all devices work) and drops the padding from every output."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", ODD_BATCH], env=env, capture_output=True,
+                         text=True, timeout=300, cwd=root)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 2 and r["batch"] == 3
+    assert np.all(np.isfinite(r["two"])) and len(r["two"]) == 3
+    np.testing.assert_allclose(r["two"], r["one"], rtol=1e-6)
+    assert np.ptp(r["two"]) > 1e-3  # three different members
