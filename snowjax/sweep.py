@@ -395,9 +395,10 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
     member's share of the batch's wall time while it held its slot). Returns the results in
     member order.
 
-    Slots whose member has finished while the queue is empty keep stepping a stale copy until
-    the last member is done (their results are ignored). ``slots`` is rounded up to a multiple
-    of the device count and down to the number of members.
+    Once the queue is empty, the batch shrinks to its live members (rounded up to a multiple of
+    the device count, or to fewer members than devices on one device), so finished slots do not
+    keep stepping; each result's ``"batch_size"`` is the batch's size when the member finished.
+    ``slots`` is rounded up to a multiple of the device count and down to the number of members.
     """
     spec, cfg = engine.spec, engine.config
     values = np.asarray(values, float).reshape(-1, 3)
@@ -440,7 +441,8 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
                "steady_time": float(st.time) if st is not None else float("nan"),
                "steady_drift": float(st.relative_drift) if st is not None else float("nan"),
                "status": _member_status(int(err_code), st is not None and st.steady),
-               "wall_time": (_time.perf_counter() - b["joined"]) / slots}
+               "wall_time": (_time.perf_counter() - b["joined"]) / slots,
+               "batch_size": slots}
         if not err_code:
             res["profiles"] = coarse_grain_frames(b["frames"], cfg)
         results[k] = res
@@ -492,6 +494,14 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
             progress(sum(r is not None for r in results), n_members,
                      float(max(t_all[m] for m, k in enumerate(slot_member) if k is not None)
                            if any(k is not None for k in slot_member) else t_all.max()))
+        live = [m for m, k in enumerate(slot_member) if k is not None]
+        size = len(live) if len(live) < ndev else int(math.ceil(len(live) / ndev) * ndev)
+        if not queue and live and size < slots:  # shrink: idle slots would keep stepping
+            keep = np.asarray(live + [live[-1]] * (size - len(live)))  # padding: a stale copy
+            states = jax.tree_util.tree_map(lambda x, keep=keep: x[keep], states)
+            params = jax.tree_util.tree_map(lambda x, keep=keep: x[keep], params)
+            slot_member = [slot_member[m] for m in live] + [None] * (size - len(live))
+            slots = size
     return results
 
 

@@ -89,6 +89,26 @@ def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
     assert abs(obs[0, 3] - obs[1, 3]) > 1.0
 
 
+def test_the_queue_shrinks_its_batch_when_slots_fall_idle_and_results_do_not_change(column):
+    """Three members through 2 slots: the third joins when the first two finish (100 steps
+    each), and the batch then shrinks to it alone instead of stepping the idle slot. Every
+    member's series and final state equal a run of that member alone (float64, 100 steps:
+    the batch's other summation order leaves ~1e-15 m, see the test above; 3e-10 m after 200)."""
+    base = dataclasses.replace(BASE, t_min=0.005, t_max=0.005, record_interval=0.0025,
+                               record_duration=0.005)
+    values = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
+    queued = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2)
+    assert [r["batch_size"] for r in queued] == [2, 2, 1]
+    assert all(r["steps"] == 100 for r in queued)
+    for v, q in zip(values, queued, strict=True):
+        a = sweep_mod.run_queue(BatchEngine(column, base), [v], slots=1)[0]
+        np.testing.assert_allclose(q["series"], a["series"], rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(q["state"].position, a["state"].position, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(q["profiles"].velocity, a["profiles"].velocity, rtol=1e-6,
+                                   atol=1e-8)
+    assert abs(queued[0]["final"][3] - queued[1]["final"][3]) > 1.0  # the members differ
+
+
 def _cli(tmp_path, monkeypatch, *extra):
     monkeypatch.setattr(sweep_mod, "build_column", lambda cfg, seed: lattice_column(cfg, seed))
     from snowjax.cli import app
@@ -151,7 +171,16 @@ TWO_DEVICES = textwrap.dedent("""
     sw = SweepSpec((0.3, 3.0), (1.0,), (0.3,), base=base, batch_size=2)
     two = run_sweep(sw, column=col)
     one = run_sweep(sw, column=col, devices=jax.devices()[:1])
+    from snowjax.sweep import BatchEngine, run_queue
+    short = dataclasses.replace(base, t_min=0.005, t_max=0.005, record_interval=0.0025,
+                                record_duration=0.005)
+    vals = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
+    q2 = run_queue(BatchEngine(col, short), vals, slots=2)  # the third ends alone: shrinks to 1
+    q1 = run_queue(BatchEngine(col, short, devices=jax.devices()[:1]), vals, slots=2)
     print(json.dumps({"devices": len(jax.devices()),
+                      "q2": [r["final"].tolist() for r in q2],
+                      "q1": [r["final"].tolist() for r in q1],
+                      "q2_sizes": [r["batch_size"] for r in q2],
                       "two": two["final_mean_velocity"].values.ravel().tolist(),
                       "one": one["final_mean_velocity"].values.ravel().tolist(),
                       "bonds2": two["final_bond_count"].values.ravel().tolist(),
@@ -175,6 +204,10 @@ def test_batch_split_over_two_host_devices_matches_one_device():
     np.testing.assert_allclose(r["two"], r["one"], rtol=1e-6)
     np.testing.assert_allclose(r["bonds2"], r["bonds1"], rtol=1e-4)
     assert abs(r["bonds2"][0] - r["bonds2"][1]) > 1.0  # two different members
+    # the work queue on 2 devices shrinks to one member for the last one (2, 2, 1) and gives
+    # the one-device observables (100 steps: rounding only)
+    assert r["q2_sizes"] == [2, 2, 1]
+    np.testing.assert_allclose(r["q2"], r["q1"], rtol=1e-9, atol=1e-9)
 
 
 def test_sweep_spec_rejects_bad_grids():
