@@ -379,7 +379,7 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
 
 
 def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress=None,
-              on_result=None) -> list[dict]:
+              on_result=None, shrink_after: float | None = None) -> list[dict]:
     """Run members through ``slots`` batch slots as a work queue: each member leaves its slot
     when it is done and the next pending member takes the slot, so the batch never waits for
     its slowest member.
@@ -395,10 +395,14 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
     member's share of the batch's wall time while it held its slot). Returns the results in
     member order.
 
-    Once the queue is empty, the batch shrinks to its live members (rounded up to a multiple of
-    the device count, or to fewer members than devices on one device), so finished slots do not
-    keep stepping; each result's ``"batch_size"`` is the batch's size when the member finished.
-    ``slots`` is rounded up to a multiple of the device count and down to the number of members.
+    Once the queue is empty, finished slots step a stale copy until the batch shrinks to its
+    live members (rounded up to a multiple of the device count, or fewer members than devices
+    on one device). A smaller batch is a new compilation, so it shrinks when the wall time spent
+    on idle slots since the last change reaches ``shrink_after`` seconds (None: the wall time
+    of the first chunk, which includes its compilation), the rent-or-buy rule: the tail then
+    costs at most about twice the better of shrinking at once and never shrinking. Each
+    result's ``"batch_size"`` is the batch's size when the member finished. ``slots`` is rounded
+    up to a multiple of the device count and down to the number of members.
     """
     spec, cfg = engine.spec, engine.config
     values = np.asarray(values, float).reshape(-1, 3)
@@ -460,9 +464,17 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
                    "joined": _time.perf_counter()}
         slot_member[m] = k
 
+    idle_wall, compile_wall = 0.0, shrink_after
     while any(k is not None for k in slot_member):
+        busy = sum(k is not None for k in slot_member)
+        t_chunk = _time.perf_counter()
         states, obs = engine.run_chunk(states, params, chunk)
         err = np.asarray(states.error)
+        t_chunk = _time.perf_counter() - t_chunk
+        if compile_wall is None:
+            compile_wall = t_chunk  # the first chunk: compilation + one chunk of work
+        if not queue:
+            idle_wall += t_chunk * (slots - busy) / slots
         t_all = np.asarray(states.time, float)
         recording = [m for m, k in enumerate(slot_member)
                      if k is not None and book[k]["steady"] is not None and not err[m]]
@@ -496,12 +508,12 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
                            if any(k is not None for k in slot_member) else t_all.max()))
         live = [m for m, k in enumerate(slot_member) if k is not None]
         size = len(live) if len(live) < ndev else int(math.ceil(len(live) / ndev) * ndev)
-        if not queue and live and size < slots:  # shrink: idle slots would keep stepping
+        if not queue and live and size < slots and idle_wall >= compile_wall:
             keep = np.asarray(live + [live[-1]] * (size - len(live)))  # padding: a stale copy
             states = jax.tree_util.tree_map(lambda x, keep=keep: x[keep], states)
             params = jax.tree_util.tree_map(lambda x, keep=keep: x[keep], params)
             slot_member = [slot_member[m] for m in live] + [None] * (size - len(live))
-            slots = size
+            slots, idle_wall = size, 0.0
     return results
 
 

@@ -97,8 +97,13 @@ def test_the_queue_shrinks_its_batch_when_slots_fall_idle_and_results_do_not_cha
     base = dataclasses.replace(BASE, t_min=0.005, t_max=0.005, record_interval=0.0025,
                                record_duration=0.005)
     values = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
-    queued = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2)
+    # shrink_after=0: shrink as soon as a slot is idle (default: once the idle slots have cost
+    # one compilation's wall time); a huge value never shrinks
+    queued = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2, shrink_after=0.0)
     assert [r["batch_size"] for r in queued] == [2, 2, 1]
+    kept = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2, shrink_after=1e9)
+    assert [r["batch_size"] for r in kept] == [2, 2, 2]
+    np.testing.assert_allclose(kept[2]["series"], queued[2]["series"], rtol=1e-7, atol=1e-9)
     assert all(r["steps"] == 100 for r in queued)
     for v, q in zip(values, queued, strict=True):
         a = sweep_mod.run_queue(BatchEngine(column, base), [v], slots=1)[0]
@@ -175,8 +180,9 @@ TWO_DEVICES = textwrap.dedent("""
     short = dataclasses.replace(base, t_min=0.005, t_max=0.005, record_interval=0.0025,
                                 record_duration=0.005)
     vals = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
-    q2 = run_queue(BatchEngine(col, short), vals, slots=2)  # the third ends alone: shrinks to 1
-    q1 = run_queue(BatchEngine(col, short, devices=jax.devices()[:1]), vals, slots=2)
+    q2 = run_queue(BatchEngine(col, short), vals, slots=2, shrink_after=0.0)  # the third: alone
+    q1 = run_queue(BatchEngine(col, short, devices=jax.devices()[:1]), vals, slots=2,
+                   shrink_after=0.0)
     print(json.dumps({"devices": len(jax.devices()),
                       "q2": [r["final"].tolist() for r in q2],
                       "q1": [r["final"].tolist() for r in q1],
