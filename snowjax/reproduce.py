@@ -764,15 +764,25 @@ def _figures(job: Job, ds, out: Path):
                    title=job.key)
 
 
-def plot_fig7(results: dict, out: Path, mode: Mode) -> Path:
+def plot_fig7(results: dict, out: Path, mode: Mode, failed: tuple = ()) -> Path:
+    """Fig 7 analogue. ``failed``: the Fig 7a Jobs that failed; each is drawn as a cross on the
+    axis at its mu_g, and the line is broken there instead of joining its neighbours."""
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    marked = False
     for v_ini, color in ((0.0, "k"), (1.0, "r")):
         pts = sorted((ds.attrs["mu_g"], recording_mean_velocity(ds))
                      for key, ds in results.items() if key.startswith(f"fig7a_v{v_ini:g}_"))
+        bad = sorted(j.spec.ground_friction for j in failed
+                     if j.key.startswith(f"fig7a_v{v_ini:g}_"))
+        pts = sorted(pts + [(mu, np.nan) for mu in bad])  # NaN breaks the line
         if pts:
             a.plot(*zip(*pts, strict=True), "o-", color=color, label=f"V_ini = {v_ini:g} m/s")
+        if bad:
+            a.plot(bad, np.zeros(len(bad)), "x", color=color, ms=9, mew=2, clip_on=False,
+                   label=None if marked else "run failed (no result)")
+            marked = True
     a.axvline(0.09, color="k", ls=":", label="paper: starts below mu_g 0.09 (V_ini = 0)")
     a.axvline(0.4, color="r", ls=":", label="paper: stops above mu_g 0.4 (V_ini = 1)")
     a.set_xlabel("ground friction mu_g")
@@ -988,7 +998,8 @@ def reproduce(out, quick: bool = False, only: list[str] | None = None, progress:
             _figures(job, ds, out)
     if any(k.startswith("fig7") for k in results) and (
             any(k.startswith("fig7") for k in ran) or not (out / "fig7.png").exists()):
-        plot_fig7(results, out, mode)
+        plot_fig7(results, out, mode,
+                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"))
     if "fig10_transition" in results and ("fig10_transition" in ran
                                           or not (out / "fig10.png").exists()):
         plot_fig10(results["fig10_transition"], results.get("scenario_1"), out, mode)

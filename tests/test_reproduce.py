@@ -5,6 +5,7 @@ for its sizes and why they are what they are.
 """
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -284,3 +285,30 @@ def test_the_table_lists_jobs_not_run_yet(tmp_path):
     assert rows["scenario_1"]["surface_velocity_paper"] == "33"
     assert rows["scenario_1"]["surface_velocity_snowjax"] == ""
     assert "not run yet" in rows["scenario_1"]["paper_note"]
+
+
+def test_fig7_marks_a_failed_member_and_breaks_its_line(tmp_path, monkeypatch):
+    """A failed Fig 7a member is a cross at its mu_g, and the line does not join across it."""
+    import matplotlib.figure
+    import xarray as xr
+
+    mode = _tiny_mode()
+    fig7a = [j for j in R.jobs(mode) if j.study == "fig7a" and j.key.startswith("fig7a_v1_")]
+    grid = [0.1, 0.2, 0.3]
+    results = {f"fig7a_v1_mug{mu:.2f}": xr.Dataset(
+        {"mean_velocity": ("time", [mu * 10.0])}, attrs={"mu_g": mu}) for mu in (0.1, 0.3)}
+    bad = fig7a[0]._replace(key="fig7a_v1_mug0.20",
+                            spec=dataclasses.replace(fig7a[0].spec, ground_friction=grid[1]))
+    seen = {}
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, path, **kw: seen.setdefault("fig", self))
+    R.plot_fig7(results, tmp_path, mode, failed=(bad,))
+    ax = seen["fig"].axes[0]
+    red = [ln for ln in ax.get_lines() if ln.get_color() == "r"]
+    line = next(ln for ln in red if ln.get_linestyle() == "-")
+    np.testing.assert_allclose(line.get_xdata(), grid)
+    y = np.asarray(line.get_ydata(), float)
+    assert np.isnan(y[1]) and np.allclose(y[[0, 2]], [1.0, 3.0])
+    cross = next(ln for ln in red if ln.get_marker() == "x")
+    np.testing.assert_allclose(cross.get_xdata(), [grid[1]])
+    assert "run failed (no result)" in [t.get_text() for t in ax.get_legend().get_texts()]
