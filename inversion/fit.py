@@ -326,6 +326,18 @@ class Evaluator:
 
 # -- the result file -----------------------------------------------------------------------
 
+def _same_profile(ds: xr.Dataset, profile: VelocityProfile) -> bool:
+    """Whether ``ds`` (a fit file) was made against ``profile``: the same numbers and labels."""
+    arrays = (("data_height", profile.height), ("data_velocity", profile.velocity),
+              ("data_velocity_std", profile.velocity_std))
+    for name, values in arrays:
+        stored = ds[name].values if name in ds.variables else None
+        if stored is None or stored.shape != np.shape(values) or not np.allclose(
+                stored, values, rtol=1e-12, atol=0.0, equal_nan=True):
+            return False
+    return all(ds.attrs.get(f"profile_{k}") == str(v) for k, v in profile.metadata().items())
+
+
 def _empty(spec: FitSpec, base, profile: VelocityProfile, n_iter: int) -> xr.Dataset:
     from snowjax import __version__
     from snowjax.io import spec_to_json
@@ -424,10 +436,26 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ds, first = None, 0
     if out is not None and out.exists():
         ds = read_dataset(out)
-        if ds.attrs.get("snowjax_fit") != spec.to_json() or (
-                ds.attrs.get("initial_state", "") != initial_source):
-            raise ValueError(f"{out} holds a different fit (settings or initial state differ); "
-                             "use another --out")
+        differ = []
+        if ds.attrs.get("snowjax_fit") != spec.to_json():
+            stored = json.loads(ds.attrs.get("snowjax_fit", "{}"))
+            now = json.loads(spec.to_json())
+            keys = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
+            differ.append("fit settings (" + ", ".join(
+                f"{k}: {stored.get(k)!r} in the file, {now.get(k)!r} now" for k in keys) + ")")
+        from snowjax.io import spec_to_json
+
+        if ds.attrs.get("snowjax_spec") != spec_to_json(base):
+            differ.append("simulation settings (the RunSpec)")
+        if not _same_profile(ds, profile):
+            differ.append(f"profile (the file fits {ds.attrs.get('profile_name', '?')!r}, this "
+                          f"call {profile.metadata().get('name', '?')!r}, or their numbers differ)")
+        if ds.attrs.get("initial_state", "") != initial_source:
+            differ.append(f"initial state ({ds.attrs.get('initial_state', '') or 'cold start'!r}"
+                          f" in the file, {initial_source or 'cold start'!r} now)")
+        if differ:
+            raise ValueError(f"{out} holds a different fit: " + "; ".join(differ) +
+                             "; rerun with the same settings to resume, or use another --out")
         first = int(ds.attrs["completed_iterations"])
         if first:
             u = jnp.asarray(json.loads(ds.attrs["next_u"]))

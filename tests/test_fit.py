@@ -161,8 +161,14 @@ def test_fit_file_is_resumable_and_refuses_other_settings(twin):
     on_disk = read_dataset(out)
     n = int(on_disk.attrs["completed_iterations"])
     assert np.all(np.isfinite(on_disk["loss"].values[:n]))
-    with pytest.raises(ValueError, match="different fit"):
+    with pytest.raises(ValueError, match=r"fit settings \(seed: 0 in the file, 5 now\)"):
         fit(profile, base, dataclasses.replace(spec, seed=5), out=out, column=column)
+    # another profile (here: the same heights, other velocities) or other simulation settings
+    other = dataclasses.replace(profile, velocity=np.asarray(profile.velocity) + 0.5)
+    with pytest.raises(ValueError, match="different fit: profile"):
+        fit(other, base, spec, out=out, column=column)
+    with pytest.raises(ValueError, match=r"different fit: simulation settings"):
+        fit(profile, dataclasses.replace(base, seed=base.seed + 1), spec, out=out, column=column)
 
 
 @pytest.fixture(scope="module")
@@ -301,7 +307,8 @@ def test_fit_from_a_stored_state_starts_in_that_flow_and_records_it(flowing_stat
     inside = (y > 0.1) & (y < 0.5 * float(ds["fit_flow_height"])) & np.isfinite(v)
     assert inside.any()
     assert 2.3 < float(np.mean(v[inside])) < 3.3, v[inside]
-    with pytest.raises(ValueError, match="initial state differ"):
+    with pytest.raises(ValueError,
+                       match=r"initial state \('fast.nc' in the file, 'cold start' now\)"):
         fit(prof, base, spec, out=out)
 
 
