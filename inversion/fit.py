@@ -486,6 +486,11 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             else:
                 losses, _, new_states, err = ev(members, states, spec.relax)
             states = new_states if spec.warm_start else None
+            if states is not None and np.asarray(err).any():
+                states = heal_states(states, np.asarray(err), 2 * k_p)
+                log(f"iteration {it + 1}: {int(np.count_nonzero(err))} member(s) failed; "
+                    "their slots continue from a healthy member's flow" if states is not None
+                    else f"iteration {it + 1}: every member failed; the next one starts anew")
             ds["sample_u"].values[it] = members
             ds["sample_loss"].values[it] = losses
             losses = losses.reshape(n_s, 2, k_p)
@@ -534,6 +539,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if done.all():
                 break
         ds = _finish(ds, ev, spec, states, log, initial)
+        ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
+            _time.perf_counter() - wall0)  # the curvature batch included
         ds.attrs["status"] = "complete"
     except KeyboardInterrupt:
         ds.attrs["status"] = "interrupted"
@@ -543,6 +550,26 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     if out is not None:
         write_dataset(ds, out)
     return ds
+
+
+def heal_states(states, err, group: int):
+    """Batched States with every failed member (``err`` [B] nonzero) replaced by a healthy one.
+
+    A failed member's state keeps its error code and its broken configuration, so a member
+    that continued from it would fail again. The donor is the first healthy member of the same
+    start (members ``s * group ... (s + 1) * group - 1``), else the first healthy member of the
+    batch. Returns None when every member failed (the next iteration then starts anew)."""
+    err = np.asarray(err).astype(bool)
+    ok = np.flatnonzero(~err)
+    if ok.size == 0:
+        return None
+    idx = np.arange(err.size)
+    for m in np.flatnonzero(err):
+        same = ok[(ok // group) == (m // group)]
+        idx[m] = same[0] if same.size else ok[0]
+    if np.array_equal(idx, np.arange(err.size)):
+        return states
+    return jax.tree_util.tree_map(lambda x: x[idx], states)
 
 
 def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,

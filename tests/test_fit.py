@@ -364,3 +364,19 @@ def test_an_odd_batch_is_padded_over_two_devices_and_gives_the_one_device_losses
     assert np.all(np.isfinite(r["two"])) and len(r["two"]) == 3
     np.testing.assert_allclose(r["two"], r["one"], rtol=1e-6)
     assert np.ptp(r["two"]) > 1e-3  # three different members
+
+
+def test_failed_members_continue_from_a_healthy_member_of_their_start():
+    """A failed slot's state is broken (and keeps its error code): the next iteration must not
+    continue it. Each failed member takes the state of a healthy one of its own start, else of
+    any healthy member; with none healthy the fit starts anew."""
+    from inversion.fit import heal_states
+
+    err = np.array([1, 0, 0, 0, 1, 1, 1, 1, 0, 1, 0, 0])  # 3 starts x 4 members
+    states = {"position": np.arange(12.0)[:, None] * np.ones((12, 2)), "error": err.copy()}
+    healed = heal_states(states, err, 4)
+    np.testing.assert_array_equal(healed["position"][:, 0],
+                                  [1, 1, 2, 3, 1, 1, 1, 1, 8, 8, 10, 11])
+    assert not healed["error"].any()
+    assert heal_states(states, np.zeros(12), 4) is states
+    assert heal_states(states, np.ones(12), 4) is None
