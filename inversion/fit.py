@@ -423,7 +423,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     paper scenario near the expected optimum) that every member starts from instead of the
     spec's cold start; the first iteration (and every cold iteration) still runs ``spinup``
     seconds before averaging. ``initial_source`` names it in the result's attributes."""
-    from snowjax.io import read_dataset, write_dataset
+    from snowjax.io import read_dataset, spec_to_json, write_dataset
 
     if base.rule != "smooth":
         raise ValueError("fit: the gradient needs the smooth bond rule (RunSpec.rule='smooth')")
@@ -443,8 +443,6 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             keys = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
             differ.append("fit settings (" + ", ".join(
                 f"{k}: {stored.get(k)!r} in the file, {now.get(k)!r} now" for k in keys) + ")")
-        from snowjax.io import spec_to_json
-
         if ds.attrs.get("snowjax_spec") != spec_to_json(base):
             differ.append("simulation settings (the RunSpec)")
         if not _same_profile(ds, profile):
@@ -486,11 +484,14 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             else:
                 losses, _, new_states, err = ev(members, states, spec.relax)
             states = new_states if spec.warm_start else None
-            if states is not None and np.asarray(err).any():
-                states = heal_states(states, np.asarray(err), 2 * k_p)
-                log(f"iteration {it + 1}: {int(np.count_nonzero(err))} member(s) failed; "
-                    "their slots continue from a healthy member's flow" if states is not None
-                    else f"iteration {it + 1}: every member failed; the next one starts anew")
+            err = np.asarray(err)
+            if states is not None and err.any():
+                states = heal_states(states, err, 2 * k_p)
+                if states is None:
+                    log(f"iteration {it + 1}: every member failed; the next one starts anew")
+                else:
+                    log(f"iteration {it + 1}: {int(np.count_nonzero(err))} member(s) failed; "
+                        "their slots continue from a healthy member's flow")
             ds["sample_u"].values[it] = members
             ds["sample_loss"].values[it] = losses
             losses = losses.reshape(n_s, 2, k_p)
