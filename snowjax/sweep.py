@@ -310,9 +310,13 @@ class BatchEngine:
         return self._snap(states, params)
 
 
-def _member_status(code: int, steady: bool) -> str:
+def _member_status(code: int, steady: bool, time: float | None = None) -> str:
+    """``complete``, ``not-steady`` or ``failed[ at t = T s]: <what>``; ``time``: the time of
+    the step that failed, from the member's own start (a failed member is frozen at its last
+    good state, one step earlier)."""
     if code:
-        return f"failed: {describe_error(code)}"
+        at = "" if time is None else f" at t = {time:.4g} s"
+        return f"failed{at}: {describe_error(code)}"
     return "complete" if steady else "not-steady"
 
 
@@ -334,19 +338,20 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
     else:
         states = start._replace(time=jnp.zeros_like(start.time), step=jnp.zeros_like(start.step))
     chunk = max(1, int(round(spec.record_interval / cfg.dt)))
-    t, times, series = 0.0, [], []
+    t, times, series, ke = 0.0, [], [], []
     steady = [None] * batch
     while t < spec.t_max - 1e-9:
         states, obs = engine.run_chunk(states, params, chunk)
         t = float(np.asarray(states.time).max())
         times.append(t)
-        series.append(obs)
+        series.append(np.asarray(obs))  # to the host once, not again at every steadiness test
+        ke.append(series[-1][:, 0])
         if progress is not None:
             progress(t)
         if t + 1e-9 >= spec.t_min:
             err = np.asarray(states.error)
-            ke = np.array(series)[:, :, 0]
-            steady = [steady_state(times, ke[:, m], window=spec.steady_window,
+            ke_all = np.stack(ke)
+            steady = [steady_state(times, ke_all[:, m], window=spec.steady_window,
                                    tolerance=spec.steady_tolerance) for m in range(batch)]
             if all(steady[m].steady or err[m] for m in range(n_live)):
                 break
@@ -355,7 +360,7 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
     for _ in range(n_frames):
         states, obs = engine.run_chunk(states, params, chunk)
         times.append(float(np.asarray(states.time).max()))
-        series.append(obs)
+        series.append(np.asarray(obs))
         frames.append(engine.snapshots(states, params))
         if progress is not None:
             progress(float(np.asarray(states.time).max()))
@@ -370,7 +375,8 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
         st = steady[m]
         res["steady_time"] = float(st.time) if st is not None else float("nan")
         res["steady_drift"] = float(st.relative_drift) if st is not None else float("nan")
-        res["status"] = _member_status(int(err[m]), st is not None and st.steady)
+        res["status"] = _member_status(int(err[m]), st is not None and st.steady,
+                                       float(np.asarray(states.time)[m]) + cfg.dt)
         if not err[m]:
             member_frames = [jax.tree_util.tree_map(lambda x, m=m: x[m], f) for f in frames]
             res["profiles"] = coarse_grain_frames(member_frames, cfg)
@@ -444,7 +450,8 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
                "state": jax.tree_util.tree_map(lambda x: np.asarray(x[m]), states),
                "steady_time": float(st.time) if st is not None else float("nan"),
                "steady_drift": float(st.relative_drift) if st is not None else float("nan"),
-               "status": _member_status(int(err_code), st is not None and st.steady),
+               "status": _member_status(int(err_code), st is not None and st.steady,
+                                        float(np.asarray(states.time)[m]) + cfg.dt),
                "wall_time": (_time.perf_counter() - b["joined"]) / slots,
                "batch_size": slots}
         if not err_code:
@@ -469,7 +476,7 @@ def run_queue(engine: BatchEngine, values, starts=None, slots: int = 8, progress
         busy = sum(k is not None for k in slot_member)
         t_chunk = _time.perf_counter()
         states, obs = engine.run_chunk(states, params, chunk)
-        err = np.asarray(states.error)
+        obs, err = np.asarray(obs), np.asarray(states.error)  # to the host once per chunk
         t_chunk = _time.perf_counter() - t_chunk
         if compile_wall is None:
             compile_wall = t_chunk  # the first chunk: compilation + one chunk of work

@@ -18,6 +18,7 @@ import snowjax.sweep as sweep_mod
 from snowjax.params import Config
 from snowjax.run import RunSpec
 from snowjax.setup import Column, Start
+from snowjax.state import describe_error
 from snowjax.step import simulator
 from snowjax.sweep import BatchEngine, SweepSpec
 from snowjax.system import make_system
@@ -67,6 +68,13 @@ def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
     assert np.all(np.isfinite(np.asarray(states.position[2])))  # frozen at its last good state
     assert int(states.step[2]) < 100 and int(states.step[0]) == 100
     assert int(np.asarray(states.rebuilds)[:2].max()) >= 1  # rebuilds happened in the batch
+    # a full batch run names the failure and its time, the last good step's (frozen) time
+    res = sweep_mod.run_batch(engine, params, 3)
+    assert not any(r["status"].startswith("failed") for r in res[:2])
+    t_fail = (res[2]["steps"] + 1) * CFG.dt  # the step after the frozen state
+    assert res[2]["steps"] == int(states.step[2]), res[2]["status"]
+    assert res[2]["error_code"] == int(err[2]), res[2]["status"]
+    assert res[2]["status"] == f"failed at t = {t_fail:.4g} s: {describe_error(int(err[2]))}"
 
     # the same members alone, with the plain simulator (its own lax.cond rebuilds). The batch
     # sums forces in another order (vmapped scatter-add), and the bonded packing amplifies the
