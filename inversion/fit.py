@@ -33,20 +33,23 @@ state is stored too; the flow states are not, so the resumed iteration spins up 
 
 Uncertainty: at the best iterate (lowest smoothed loss over the last ``patience`` iterations of
 any start), a curvature batch evaluates the misfit at u* +- h eps_j (``curvature_pairs`` pairs)
-and at u*; a least-squares quadratic fit to these and to every member the optimiser simulated within
-2 max(h, s) of u* gives the Hessian H of chi2 (the mean over the K' data
-points of squared normalised residuals). With chi2 = (1/K') sum r^2 and Gaussian residuals, the
-negative log-likelihood is K'/2 chi2, so cov(u) = (K'/2 H)^-1. Directions with a non-positive
-eigenvalue are reported as unconstrained (infinite standard deviation) and the eigenvectors are
-written out. The misfit of a chaotic flow is noisy (nearby parameters give different
-realisations), so the Fisher part alone is overconfident; the regression's own coefficient
-covariance (residual variance x (A^T A)^-1) gives, by the delta method, the covariance of the
-fitted minimum d* = -H^-1 b, which is added. When d* lies within 2 h of u*, the estimate is
-moved to u* + d* (``polished``); otherwise u* is kept and |d*|^2 is added to the variance.
-Physical standard deviations use the delta method (d eta/du = eta, d mu_g / du =
-(hi - lo) s(u)(1 - s(u))). The reported ``*_std`` is the larger of the curvature value and the
-spread of the converged starts (the fits' run-to-run scatter), so noise that the curvature does
-not see is not hidden.
+and at u*, every member continuing from one common flow (that of the best start's best-fitting
+member of the last iteration, relaxed for ``relax``; after a resume, or with ``redo_curvature``,
+the initial state with the full ``spinup``); a least-squares quadratic fit to these and to every
+member the optimiser simulated within 2 max(h, s) of u* gives the Hessian H of chi2 (the mean
+over the K' data points of squared normalised residuals). With chi2 = (1/K') sum r^2 and
+Gaussian residuals, the negative log-likelihood is K'/2 chi2, so cov(u) = (K'/2 H)^-1.
+Directions with a non-positive eigenvalue are reported as unconstrained (infinite standard
+deviation) and the eigenvectors are written out. The misfit of a chaotic flow is noisy (nearby
+parameters give different realisations), so the Fisher part alone is overconfident; the
+regression's own coefficient covariance (residual variance x (A^T A)^-1) gives, by the delta
+method, the covariance of the fitted minimum d* = -H^-1 b, which is added. When d* lies within 2
+h of u*, the estimate is moved to u* + d* (``polished``); otherwise u* is kept and |d*|^2 is
+added to the variance. Physical standard deviations use the delta method (d eta/du = eta, d mu_g
+/ du = (hi - lo) s(u)(1 - s(u))). The reported ``*_std`` is the larger of the curvature value
+and the spread of the converged starts (the fits' run-to-run scatter), so noise that the
+curvature does not see is not hidden. Where a direction is unconstrained, ``*_constrained_std``
+and ``*_conditional_std`` (:func:`partial_uncertainties`) say what the data do fix.
 """
 
 from __future__ import annotations
@@ -338,6 +341,12 @@ def _same_profile(ds: xr.Dataset, profile: VelocityProfile) -> bool:
     return all(ds.attrs.get(f"profile_{k}") == str(v) for k, v in profile.metadata().items())
 
 
+# what the iterations write (kept by ``redo_curvature``; the rest comes from :func:`_finish`)
+_ITERATE_VARS = ("u", "theta", "loss", "loss_std", "grad", "grad_std", "sample_u",
+                 "sample_loss", "failed_members", "converged", "data_velocity",
+                 "data_velocity_std")
+
+
 def _empty(spec: FitSpec, base, profile: VelocityProfile, n_iter: int) -> xr.Dataset:
     from snowjax import __version__
     from snowjax.io import spec_to_json
@@ -415,14 +424,18 @@ def _load_opt_state(ds: xr.Dataset, template):
 
 def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, column=None,
         progress: bool = False, log: Callable[[str], None] | None = None,
-        initial=None, initial_source: str = "") -> xr.Dataset:
+        initial=None, initial_source: str = "", redo_curvature: bool = False) -> xr.Dataset:
     """Fit (eta_a, eta_f, mu_g) of ``base`` (a :class:`snowjax.run.RunSpec`, smooth rule) to
     ``profile``. With ``out`` the Dataset is rewritten after each iteration and resumed from.
 
     ``initial``: a :class:`snowjax.run.WarmStart` of the same column (e.g. the steady state of a
     paper scenario near the expected optimum) that every member starts from instead of the
     spec's cold start; the first iteration (and every cold iteration) still runs ``spinup``
-    seconds before averaging. ``initial_source`` names it in the result's attributes."""
+    seconds before averaging. ``initial_source`` names it in the result's attributes.
+
+    ``redo_curvature``: with a finished ``out``, run its curvature batch again (every member
+    from ``initial``, or cold, with the full ``spinup``; the iterates are kept) and rewrite the
+    best values and uncertainties; a file still iterating is resumed as usual."""
     from snowjax.io import read_dataset, spec_to_json, write_dataset
 
     if base.rule != "smooth":
@@ -459,7 +472,16 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             u = jnp.asarray(json.loads(ds.attrs["next_u"]))
             opt_state = _load_opt_state(ds, opt_state)
             if ds.attrs["status"] == "complete":
-                return ds
+                if not redo_curvature:
+                    return ds
+                first = spec.max_iter  # no more iterations: straight to the curvature batch
+                ds = ds.drop_vars([k for k in ds.data_vars if k not in _ITERATE_VARS
+                                   and not k.startswith("opt_state_")]
+                                  + [c for c in ("parameter_", "mode", "fit_height")
+                                     if c in ds.coords])
+                ds.attrs["history"] += (
+                    f"\n{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}: "
+                    "curvature batch redone from the initial state")
     if ds is None:
         ds = _empty(spec, base, profile, spec.max_iter)
         ds.attrs["initial_state"] = initial_source
@@ -540,8 +562,11 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if done.all():
                 break
         ds = _finish(ds, ev, spec, states, log, initial)
-        ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
-            _time.perf_counter() - wall0)  # the curvature batch included
+        if first >= spec.max_iter and redo_curvature:  # the first curvature batch stays counted
+            ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
+        else:
+            ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
+                _time.perf_counter() - wall0)  # the curvature batch included
         ds.attrs["status"] = "complete"
     except KeyboardInterrupt:
         ds.attrs["status"] = "interrupted"
@@ -573,6 +598,15 @@ def heal_states(states, err, group: int):
     return jax.tree_util.tree_map(lambda x: x[idx], states)
 
 
+def curvature_donor(last_losses, start: int, per: int) -> int:
+    """The member (index into the last iteration's batch, ``per`` members per start) whose
+    state every curvature member continues from: ``start``'s member with the lowest finite
+    chi2 in the last iteration (its first member if none is finite)."""
+    last = np.asarray(last_losses, float).reshape(-1, per)[start]
+    ok = np.isfinite(last)
+    return start * per + (int(np.argmin(np.where(ok, last, np.inf))) if ok.any() else 0)
+
+
 def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
             initial=None) -> xr.Dataset:
     """Best iterate, curvature batch, uncertainties, fitted profile."""
@@ -589,12 +623,15 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     d = np.concatenate([np.zeros((1, 3)), spec.curvature_step * eps,
                         -spec.curvature_step * eps])
     members = u_best[None, :] + d
-    # warm start the curvature batch from the best start's slots (states of that start)
+    # warm start every curvature member from one state: the best start's member that fitted
+    # best in the last iteration. One common state (not each slot's own) keeps the batch's
+    # differences due to the parameters, and a slot whose flow stopped or failed is not
+    # carried on (a stopped cohesive plug stays stopped: that was chi2's floor in a tail fit)
     st = None
     if states is not None:
         per = 2 * spec.pairs
-        slots = [s_best * per + (k % per) for k in range(members.shape[0])]
-        st = jax.tree_util.tree_map(lambda x: x[np.asarray(slots)], states)
+        donor = curvature_donor(ds["sample_loss"].values[n - 1], s_best, per)
+        st = jax.tree_util.tree_map(lambda x: x[np.full(members.shape[0], donor)], states)
         losses, profiles, _, err = ev(members, st, spec.relax)
     else:
         st = None if initial is None else ev.warm_states(initial, members.shape[0])
@@ -666,6 +703,10 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds[f"{name}_start_spread"] = ((), float(spread[k]))
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
+    partial = partial_uncertainties(ds, lo_hi)
+    for name, values in partial.items():
+        for k, pname in enumerate(PARAMETERS):
+            ds[f"{pname}_{name}"] = ((), float(values[k]), {"long_name": _PARTIAL_DOC[name]})
     ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
     ds.attrs["polished"] = int(polished)  # best = curvature-batch minimum (within 2 h of u*)
     try:
@@ -686,7 +727,55 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
                              for k, nm in enumerate(PARAMETERS)) +
         f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
+    if np.any(w_f <= 0):
+        log("within the constrained directions only: " + ", ".join(
+            f"{nm} +- {partial['constrained_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)) +
+            "; the others held at the best values: " + ", ".join(
+            f"{nm} +- {partial['conditional_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)))
     return ds
+
+
+_PARTIAL_DOC = {
+    "conditional_std": "uncertainty of this parameter with the other free ones held at the best "
+                       "values (1/sqrt of the Fisher diagonal; inf where that is <= 0); data term "
+                       "only",
+    "constrained_std": "uncertainty within the constrained directions only (Fisher pseudo-"
+                       "inverse over the modes with eigenvalue > 0); data term only; it says "
+                       "nothing about the unconstrained directions, along which it is unbounded",
+}
+
+
+def partial_uncertainties(ds: xr.Dataset, mu_bounds=None) -> dict[str, np.ndarray]:
+    """Finite uncertainties for a fit whose full ``*_std`` may be infinite.
+
+    From the Fisher eigen-decomposition F = V diag(w) V^T that :func:`fit` stores
+    (``fisher_eigenvalues``, ``fisher_eigenvectors``, in u) and the best parameters:
+
+    - ``conditional_std``: 1/sqrt(F_ii), each parameter alone with the others held at the best
+      values (never larger than the full std; inf where F_ii <= 0);
+    - ``constrained_std``: sqrt of the diagonal of V diag(1/w, w > 0; 0 otherwise) V^T, the
+      spread that the constrained directions allow; a parameter that lies wholly along an
+      unconstrained direction gets 0 here and inf in ``*_std``, so read the two together.
+
+    Both are mapped to physical units with the coordinate Jacobian at the best point, as
+    ``*_std`` is, and both omit the regression's placement noise and the start spread that
+    ``*_std`` includes. Works on a fit file written before these variables existed."""
+    if mu_bounds is None:
+        mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
+    w = np.asarray(ds["fisher_eigenvalues"].values, float)
+    v = np.asarray(ds["fisher_eigenvectors"].values, float)
+    used = np.isfinite(w)
+    w, v = w[used], v[:, used]  # [m], [3, m]
+    theta = np.array([float(ds[name]) for name in PARAMETERS])
+    jac = jacobian_diag(to_unconstrained(theta, mu_bounds), mu_bounds)
+    fii = np.einsum("ik,k,ik->i", v, w, v)
+    free = np.abs(v).sum(1) > 0  # a fixed parameter has a zero row
+    with np.errstate(divide="ignore"):
+        cond = np.where(fii > 0, 1.0 / np.sqrt(np.where(fii > 0, fii, 1.0)), np.inf)
+        inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
+    cons = np.sqrt(np.einsum("ik,k,ik->i", v, inv_w, v))
+    cond = np.where(free, cond, 0.0)
+    return {"conditional_std": cond * jac, "constrained_std": cons * jac}
 
 
 def plot_fit(ds: xr.Dataset, path) -> Path:

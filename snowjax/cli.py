@@ -355,6 +355,10 @@ def fit(
                                    "start"),
     spinup: float = typer.Option(None, "--spinup", help="seconds run before the first average "
                                  "(default: 60 s full, 2 s quick)"),
+    redo_curvature: bool = typer.Option(False, "--redo-curvature", help="OUT is finished: run "
+                                        "its curvature batch again, every member from the "
+                                        "initial state with the full spin-up, and rewrite the "
+                                        "best values and uncertainties (iterates kept)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
@@ -395,7 +399,8 @@ def fit(
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
         ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
                      progress=progress,
-                     initial_source=str(warm_from) if warm_from is not None else "")
+                     initial_source=str(warm_from) if warm_from is not None else "",
+                     redo_curvature=redo_curvature)
     except (ProfileError, ParameterError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:

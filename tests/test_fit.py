@@ -8,10 +8,13 @@ import numpy as np
 import pytest
 
 from inversion.fit import (
+    Evaluator,
     FitSpec,
     antithetic_gradient,
+    curvature_donor,
     fit,
     jacobian_diag,
+    partial_uncertainties,
     quadratic_hessian,
     synthetic_profile,
     to_physical,
@@ -95,6 +98,47 @@ def test_quadratic_fit_recovers_a_known_hessian():
         quadratic_hessian(d[:5], loss[:5])
 
 
+def _fisher_ds(f, theta, free=(0, 1, 2)):
+    """A fit-file stand-in holding the Fisher eigen-decomposition of ``f`` over ``free``."""
+    import xarray as xr
+
+    w_f, v_f = np.linalg.eigh(f)
+    w, v = np.full(3, np.nan), np.zeros((3, 3))
+    w[: len(free)] = w_f
+    v[np.ix_(free, np.arange(len(free)))] = v_f
+    ds = xr.Dataset({"fisher_eigenvalues": (("mode",), w),
+                     "fisher_eigenvectors": (("parameter", "mode"), v)},
+                    attrs={"snowjax_fit": FitSpec().to_json()})
+    for name, value in zip(("eta_a", "eta_f", "mu_g"), theta, strict=True):
+        ds[name] = ((), value)
+    return ds
+
+
+def test_partial_uncertainties_match_the_inverse_and_the_diagonal_of_a_known_fisher():
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    theta = (0.3, 2.0, 0.4)
+    jac = jacobian_diag(to_unconstrained(np.array(theta)))
+    # positive definite: the constrained std is the full one, sqrt(diag F^-1); the
+    # conditional one is 1/sqrt(F_ii), never larger (Cauchy-Schwarz)
+    f = q @ np.diag([4.0, 1.0, 0.25]) @ q.T
+    got = partial_uncertainties(_fisher_ds(f, theta))
+    np.testing.assert_allclose(got["constrained_std"], np.sqrt(np.diag(np.linalg.inv(f))) * jac,
+                               rtol=1e-10)
+    np.testing.assert_allclose(got["conditional_std"], jac / np.sqrt(np.diag(f)), rtol=1e-10)
+    assert np.all(got["conditional_std"] < got["constrained_std"])
+    # one unconstrained direction along mu_g alone: mu_g's conditional std is inf and its
+    # constrained std 0, the others see only their own block
+    f = np.diag([4.0, 1.0, -0.5])
+    got = partial_uncertainties(_fisher_ds(f, theta))
+    np.testing.assert_allclose(got["constrained_std"][:2], jac[:2] * [0.5, 1.0], rtol=1e-10)
+    assert got["constrained_std"][2] == 0.0 and np.isinf(got["conditional_std"][2])
+    # only mu_g free (eta fixed): the fixed parameters get 0
+    got = partial_uncertainties(_fisher_ds(np.array([[16.0]]), theta, free=(2,)))
+    np.testing.assert_allclose(got["conditional_std"], [0.0, 0.0, jac[2] / 4.0], rtol=1e-10)
+    np.testing.assert_allclose(got["constrained_std"], got["conditional_std"], rtol=1e-10)
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(starts=()), "at least one start"),
     (dict(starts=((0.0, 1.0, 0.5),)), "eta_a and eta_f must be in"),
@@ -143,6 +187,7 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
         est, std = float(ds[name]), float(ds[f"{name}_std"])
         assert std >= float(ds[f"{name}_start_spread"])  # never below the starts' scatter
+        assert float(ds[f"{name}_conditional_std"]) <= std  # the others held: never wider
         assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
     # the fit improved on its starts and the profile provenance is carried into the file
     n = int(ds.attrs["completed_iterations"])
@@ -150,6 +195,45 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     assert "twin experiment" in ds.attrs["profile_source"]
     yf = ds["fit_height"].values  # the fitted profile is stored (the bin at y = 0 is empty)
     assert np.all(np.isfinite(ds["fit_velocity"].values[(yf > 0.1) & (yf <= 0.5)]))
+
+
+def test_the_curvature_batch_continues_from_the_best_fitting_member_of_the_best_start():
+    # two starts x 4 members; start 1's members: a stopped flow (5.4), a failed one (NaN), ...
+    last = [0.1, 0.2, 0.3, 0.4, 5.4, np.nan, 0.05, 2.0]
+    assert curvature_donor(last, 1, 4) == 6
+    assert curvature_donor(last, 0, 4) == 0
+    assert curvature_donor([np.nan] * 8, 1, 4) == 4  # none finite: the start's first member
+
+
+def test_redo_curvature_keeps_the_iterates_and_reruns_the_batch_from_the_start(twin, tmp_path):
+    """``redo_curvature`` on a finished file: the iterates stay, the curvature batch runs again
+    with every member from the initial state (here the cold start) and the full spin-up, so its
+    chi2 at u* is what a fresh evaluation there gives."""
+    import shutil
+
+    from snowjax.io import read_dataset
+
+    ds, profile, spec, base, column, out = twin
+    copy = tmp_path / "fit.nc"
+    shutil.copy(out, copy)
+    redone = fit(profile, base, spec, out=copy, column=column, redo_curvature=True)
+    for name in ("u", "sample_loss", "loss", "grad"):
+        np.testing.assert_array_equal(redone[name].values, ds[name].values)
+    assert redone.attrs["status"] == "complete" and "curvature batch redone" in \
+        redone.attrs["history"]
+    assert float(redone.attrs["curvature_redo_wall_time_s"]) > 0
+    assert float(redone.attrs["wall_time_s"]) == float(ds.attrs["wall_time_s"])
+    s_best, it_best = int(redone.attrs["best_start"]), int(redone.attrs["best_iteration"])
+    u_star = ds["u"].values[it_best, s_best]
+    # the same batch evaluated afresh from the cold start (the same batch: in float32 a chaotic
+    # flow's rounding, and so its chi2, depends on what else is in the vmapped batch)
+    members = u_star + redone["curvature_offset"].values[: 1 + 2 * spec.curvature_pairs]
+    fresh, *_ = Evaluator(profile, base, spec, column=column)(members, None, spec.spinup)
+    np.testing.assert_allclose(redone["curvature_loss"].values[: members.shape[0]],
+                               np.asarray(fresh), rtol=1e-4)
+    back = read_dataset(copy)  # written, and readable
+    assert float(back["fit_loss"]) == float(redone["fit_loss"])
+    assert int(back.attrs["unconstrained_directions"]) >= 0
 
 
 def test_fit_file_is_resumable_and_refuses_other_settings(twin):
