@@ -11,14 +11,18 @@ import nbformat as nbf
 HERE = Path(__file__).parent
 
 SETUP = """\
-import dataclasses, os
-import numpy as np
+import dataclasses
+import os
+from pathlib import Path
+
 import matplotlib.pyplot as plt
 from IPython.display import Image, display
 
+import inversion
+from inversion.fit import fit, partial_uncertainties, plot_fit
 from inversion.profiles import load_default
-from inversion.fit import fit, plot_fit
 from snowjax.cli import fit_settings
+from snowjax.io import read_dataset
 
 TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"  # tests: seconds, not minutes
 base, spec = fit_settings(quick=True)  # fit_settings(quick=False): full size (hours on 2 cores)
@@ -27,6 +31,25 @@ if TEST:
                                average=0.3)
 """
 
+
+FULL_RESULT = """\
+full = Path(inversion.__file__).parents[1] / "docs" / "fits" / "WHICH_full.nc"
+if full.exists():
+    res = read_dataset(full)
+    print(f"{full.name}: {res.attrs['completed_iterations']} iterations, {res.attrs['status']}, "
+          f"{res.attrs.get('unconstrained_directions', '?')} unconstrained direction(s)")
+    if "eta_a" in res:  # the curvature batch ran
+        part = partial_uncertainties(res)
+        for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
+            print(f"{name} = {float(res[name]):.3g}: std {float(res[name + '_std']):.2g}, "
+                  f"constrained {part['constrained_std'][k]:.2g}, "
+                  f"conditional {part['conditional_std'][k]:.2g}")
+    png = full.with_suffix(".png")
+    if png.exists():
+        display(Image(filename=str(png)))
+else:
+    print(f"{full} is not in this installation (it ships with the repository)")
+"""
 
 def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
     nb = nbf.v4.new_notebook()
@@ -46,7 +69,7 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             f'profile = load_default("{which}")\n'
             'print(profile.method)\nprint(profile.source)\n'
             'plt.errorbar(profile.velocity, profile.height, xerr=profile.velocity_std, fmt="o")\n'
-            'plt.xlabel("velocity [m/s]"); plt.ylabel("height [m]"); plt.title(profile.name)\n'
+            'plt.xlabel("velocity [m/s]")\nplt.ylabel("height [m]")\nplt.title(profile.name)\n'
             'plt.show()'),
         nbf.v4.new_markdown_cell(
             "The quick settings run short, non-steady flows on a 0.96 m x 0.8 m column, so the "
@@ -63,6 +86,15 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             'print(ds["fisher_eigenvalues"].values)\n'
             'print(ds["fisher_eigenvectors"].to_pandas())\n'
             f'display(Image(filename=str(plot_fit(ds, "fit_{which}.png"))))'),
+        nbf.v4.new_markdown_cell(
+            "## The full-size result\n\n"
+            f"`docs/fits/{which}_full.nc` holds the full-size fit of this profile (1329 disks, "
+            "hours on 2 cores; its command is in docs/RESULTS.md). Where a direction is "
+            "unconstrained, every `*_std` is infinite; `*_constrained_std` is the spread "
+            "within the constrained directions and `*_conditional_std` the spread of one "
+            "parameter with the others held at the best values (data term only, see "
+            "`inversion.fit.partial_uncertainties`)."),
+        nbf.v4.new_code_cell(FULL_RESULT.replace("WHICH", which)),
     ]
     return nb
 
@@ -77,13 +109,14 @@ def sweep_notebook() -> nbf.NotebookNode:
             "The full Fig 4 grid: `snowjax sweep --eta-a 0.1,0.3,1,3,10 --eta-f 0.1,0.3,1,3,10 "
             "--mu-g 0.5 --out fig4.nc` (see docs/RESULTS.md)."),
         nbf.v4.new_code_cell(
-            "import dataclasses, os\n"
-            "from IPython.display import Image, display\n"
+            "import dataclasses\n"
+            "import os\n\n"
+            "from IPython.display import Image, display\n\n"
             "from snowjax.cli import quick_spec\n"
+            "from snowjax.regimes import plot_sweep, regime_map\n"
             "from snowjax.run import RunSpec\n"
             "from snowjax.setup import Start\n"
-            "from snowjax.sweep import SweepSpec, run_sweep\n"
-            "from snowjax.regimes import regime_map, plot_sweep\n"
+            "from snowjax.sweep import SweepSpec, run_sweep\n\n"
             'TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"\n'
             'base = quick_spec(RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0)))\n'
             "if TEST:\n"
@@ -102,6 +135,6 @@ def sweep_notebook() -> nbf.NotebookNode:
 if __name__ == "__main__":
     nbf.write(fit_notebook("front", "scenario 1, (eta_a, eta_f, mu_g) = (0.1, 10, 0.5): a fast "
                            "sheared flow"), HERE / "fit_front.ipynb")
-    nbf.write(fit_notebook("tail", "scenario 7, (eta_a, eta_f, mu_g) = (10, 0.1, 0.35) from V_ini = 10 m/s: a slow plug"),
-              HERE / "fit_tail.ipynb")
+    nbf.write(fit_notebook("tail", "scenario 7, (eta_a, eta_f, mu_g) = (10, 0.1, 0.35) from "
+                           "V_ini = 10 m/s: a slow plug"), HERE / "fit_tail.ipynb")
     nbf.write(sweep_notebook(), HERE / "sweep.ipynb")
