@@ -496,6 +496,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ds.attrs["status"] = "running"
     try:
         for it in range(first, spec.max_iter):
+            if done.all():  # resumed after every start had stopped: to the curvature batch
+                break
             eps = eps_all[it]
             un = np.asarray(u)
             plus = un[:, None, :] + spec.smoothing * eps
@@ -793,16 +795,20 @@ def plot_fit(ds: xr.Dataset, path) -> Path:
         yf = ds["fit_height"].values
         ok = yf <= float(ds["fit_flow_height"]) + 1e-9
         u, s = ds["fit_velocity"].values[ok], ds["fit_velocity_std"].values[ok]
-        ax[0].plot(u, yf[ok], "C0-", label="fit: " + ", ".join(
+        chi2 = f" (chi2 {float(ds['fit_loss']):.3g})" if "fit_loss" in ds else ""
+        ax[0].plot(u, yf[ok], "C0-", label="fit" + chi2 + ": " + ", ".join(
             f"{k} {float(ds[k]):.3g}+-{float(ds[k + '_std']):.2g}" for k in PARAMETERS))
         ax[0].fill_betweenx(yf[ok], u - s, u + s, color="C0", alpha=0.2)
     ax[0].set_xlabel("velocity [m/s]")
     ax[0].set_ylabel("height above ground [m]")
     ax[0].legend(fontsize=7, loc="upper left")
     n = int(ds.attrs["completed_iterations"])
-    for s in ds["start"].values:
-        ax[1].errorbar(np.arange(n), ds["loss"].values[:n, s], yerr=ds["loss_std"].values[:n, s],
-                       marker=".", label=f"start {s}")
+    for s in ds["start"].values:  # iterations counted from 1, as the log counts them
+        ax[1].errorbar(np.arange(1, n + 1), ds["loss"].values[:n, s],
+                       yerr=ds["loss_std"].values[:n, s], marker=".", label=f"start {s}")
+    if "best_iteration" in ds.attrs:
+        it, st = int(ds.attrs["best_iteration"]), int(ds.attrs["best_start"])
+        ax[1].plot(it + 1, ds["loss"].values[it, st], "k*", ms=12, label="best iterate")
     ax[1].set_xlabel("iteration")
     ax[1].set_ylabel("smoothed chi2")
     ax[1].set_yscale("log")

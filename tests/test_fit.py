@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import inversion.fit as fit_mod
 from inversion.fit import (
     Evaluator,
     FitSpec,
@@ -253,6 +254,28 @@ def test_fit_file_is_resumable_and_refuses_other_settings(twin):
         fit(other, base, spec, out=out, column=column)
     with pytest.raises(ValueError, match=r"different fit: simulation settings"):
         fit(profile, dataclasses.replace(base, seed=base.seed + 1), spec, out=out, column=column)
+
+
+def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, tmp_path):
+    """An interruption after the stopping rule had stopped every start (but before the file was
+    complete) resumes straight into the curvature batch."""
+    from snowjax.io import read_dataset, write_dataset
+
+    ds, profile, spec, base, column, out = twin
+    n = int(ds.attrs["completed_iterations"])
+    assert n >= 2
+    cut = read_dataset(out)
+    cut = cut.drop_vars([k for k in cut.data_vars if not k.startswith("opt_state_")
+                         and k not in fit_mod._ITERATE_VARS])
+    cut.attrs.update(status="interrupted", completed_iterations=n - 1)
+    cut["converged"].values[n - 2] = 1  # every start stopped at iteration n - 1
+    cut["loss"].values[n - 1] = np.nan  # the iteration after it never ran
+    write_dataset(cut, tmp_path / "cut.nc")
+    done = fit(profile, base, spec, out=tmp_path / "cut.nc", column=column)
+    assert done.attrs["status"] == "complete"
+    assert int(done.attrs["completed_iterations"]) == n - 1
+    assert np.all(np.isnan(done["loss"].values[n - 1]))  # nothing was simulated after the stop
+    assert np.isfinite(float(done["fit_loss"]))
 
 
 @pytest.fixture(scope="module")
