@@ -341,12 +341,6 @@ def _same_profile(ds: xr.Dataset, profile: VelocityProfile) -> bool:
     return all(ds.attrs.get(f"profile_{k}") == str(v) for k, v in profile.metadata().items())
 
 
-# what the iterations write (kept by ``redo_curvature``; the rest comes from :func:`_finish`)
-_ITERATE_VARS = ("u", "theta", "loss", "loss_std", "grad", "grad_std", "sample_u",
-                 "sample_loss", "failed_members", "converged", "data_velocity",
-                 "data_velocity_std")
-
-
 def _empty(spec: FitSpec, base, profile: VelocityProfile, n_iter: int) -> xr.Dataset:
     from snowjax import __version__
     from snowjax.io import spec_to_json
@@ -446,7 +440,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     opt = _opt(spec)
     u = jnp.asarray(to_unconstrained(np.array(spec.starts), lo_hi))
     opt_state = jax.vmap(opt.init)(u)
-    ds, first = None, 0
+    ds, first, redoing = None, 0, False
     if out is not None and out.exists():
         ds = read_dataset(out)
         differ = []
@@ -474,8 +468,11 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if ds.attrs["status"] == "complete":
                 if not redo_curvature:
                     return ds
-                first = spec.max_iter  # no more iterations: straight to the curvature batch
-                ds = ds.drop_vars([k for k in ds.data_vars if k not in _ITERATE_VARS
+                first, redoing = spec.max_iter, True  # straight to the curvature batch
+                # keep what the iterations wrote (the variables of an empty fit file, the
+                # optax state); the rest is the curvature batch's, rewritten by _finish
+                keep = set(_empty(spec, base, profile, 1).data_vars)
+                ds = ds.drop_vars([k for k in ds.data_vars if k not in keep
                                    and not k.startswith("opt_state_")]
                                   + [c for c in ("parameter_", "mode", "fit_height")
                                      if c in ds.coords])
@@ -564,7 +561,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if done.all():
                 break
         ds = _finish(ds, ev, spec, states, log, initial)
-        if first >= spec.max_iter and redo_curvature:  # the first curvature batch stays counted
+        if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
         else:
             ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (

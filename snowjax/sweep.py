@@ -338,20 +338,19 @@ def run_batch(engine: BatchEngine, params: Params, n_live: int, progress=None,
     else:
         states = start._replace(time=jnp.zeros_like(start.time), step=jnp.zeros_like(start.step))
     chunk = max(1, int(round(spec.record_interval / cfg.dt)))
-    t, times, series, ke = 0.0, [], [], []
+    t, times, series = 0.0, [], []
     steady = [None] * batch
     while t < spec.t_max - 1e-9:
         states, obs = engine.run_chunk(states, params, chunk)
         t = float(np.asarray(states.time).max())
         times.append(t)
         series.append(np.asarray(obs))  # to the host once, not again at every steadiness test
-        ke.append(series[-1][:, 0])
         if progress is not None:
             progress(t)
         if t + 1e-9 >= spec.t_min:
             err = np.asarray(states.error)
-            ke_all = np.stack(ke)
-            steady = [steady_state(times, ke_all[:, m], window=spec.steady_window,
+            ke = np.stack(series)[:, :, 0]
+            steady = [steady_state(times, ke[:, m], window=spec.steady_window,
                                    tolerance=spec.steady_tolerance) for m in range(batch)]
             if all(steady[m].steady or err[m] for m in range(n_live)):
                 break

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-import inversion.fit as fit_mod
 from inversion.fit import (
     Evaluator,
     FitSpec,
@@ -265,8 +264,8 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     n = int(ds.attrs["completed_iterations"])
     assert n >= 2
     cut = read_dataset(out)
-    cut = cut.drop_vars([k for k in cut.data_vars if not k.startswith("opt_state_")
-                         and k not in fit_mod._ITERATE_VARS])
+    cut = cut.drop_vars([k for k in cut.data_vars if "iteration" not in cut[k].dims
+                         and not k.startswith(("opt_state_", "data_"))])  # the curvature's
     cut.attrs.update(status="interrupted", completed_iterations=n - 1)
     cut["converged"].values[n - 2] = 1  # every start stopped at iteration n - 1
     cut["loss"].values[n - 1] = np.nan  # the iteration after it never ran
