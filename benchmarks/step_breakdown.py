@@ -2,10 +2,11 @@
 
     python benchmarks/step_breakdown.py [--repeats 50]
 
-Full-size scenario 1 column (packed, 0.2 s of flow first), fp32. Pieces: the pair law over all
-pair slots, the scatter-add of forces and torques, the neighbour criterion, a forced neighbour
-rebuild with history remap, and a whole step inside a 100-step loop. Each number is the median
-per call (includes one dispatch, ~10-15 us, except the in-loop step). Last line: one JSON object.
+Full-size scenario 1 column (packed, 0.2 s of flow first), fp32. Pieces: the forces of the
+contact table (gathers, pair law, owner and reverse shares) and the neighbour criterion, each
+inside a 100-step loop; a table build, a history remap and a whole rebuild (each one call,
+including one dispatch of ~10 us); and a whole step inside a 100-step loop. Medians. Last line:
+one JSON object.
 """
 
 import argparse
@@ -29,7 +30,6 @@ def median_us(f, args, repeats, per=1):
 
 
 def main():
-    from snowjax.forces import pair_interactions
     from snowjax.neighbors import displacement_criterion
     from snowjax.params import Config
     from snowjax.rollout import Runner
@@ -61,27 +61,40 @@ def main():
     st = runner.state
     sp = strip(cfg.length)
 
-    forces = jax.jit(lambda s: pair_interactions(
-        s.position, s.velocity, s.angular_velocity, s.history, s.neighbors.idx, system, p, cfg,
-        rule, sp.displacement).force)
-    F = forces(st)
+    from snowjax.step import _table_forces
+    from snowjax.table import remap_table_history
 
-    @jax.jit
-    def scatter(s, F):
-        i, j = s.neighbors.idx
-        n = s.position.shape[0]
-        idx = jnp.concatenate([i, j])
-        return jnp.zeros((n + 1, 2), F.dtype).at[idx].add(jnp.concatenate([F, -F]))
+    def loop(body, n=100):
+        return jax.jit(lambda s: jax.lax.fori_loop(0, n, lambda k, s: body(s), s))
 
-    crit = jax.jit(lambda s: displacement_criterion(s.displacement, s.band, system.mobile,
-                                                    sim.builder.n_bands))
+    def forces_body(s):
+        f, t, res = _table_forces(s, s.neighbors.nbr, sim.builder.n_rows, system, p, cfg, rule,
+                                  sp.wrap, s.step)
+        v = s.velocity.at[: f.shape[0]].add(1e-12 * f)
+        return s._replace(velocity=v, history=res.history)
+
+    def crit_body(s):
+        c = displacement_criterion(s.displacement, s.band, system.mobile, sim.builder.n_bands)
+        return s._replace(displacement=s.displacement * (1.0 + 1e-9 * c))
+
+    build = jax.jit(lambda s: sim.builder.rebuild(s.position, s.neighbors))
+    remap = jax.jit(lambda s, t: remap_table_history(s.neighbors, s.history, t))
     rebuild = jax.jit(sim.rebuild_fn)
-    steps = jax.jit(lambda s: jax.lax.fori_loop(0, 100, lambda k, s: sim.step_fn(s, p), s))
+    steps = loop(lambda s: sim.step_fn(s, p))
+    table = build(st)
+    n_pairs = int(jnp.sum(st.pairs[0] < st.position.shape[0]))
     out = {
-        "pair_slots": int(st.neighbors.idx.shape[1]),
-        "us_pair_law": median_us(forces, (st,), a.repeats),
-        "us_scatter": median_us(scatter, (st, F), a.repeats),
-        "us_criterion": median_us(crit, (st,), a.repeats),
+        "row_capacity": st.neighbors.row_capacity,
+        "reverse_capacity": st.neighbors.reverse_capacity,
+        "pair_slots": int(st.neighbors.nbr.size),
+        "listed_pairs": n_pairs,
+        "touching_pairs": int(jnp.sum(st.pair_history.shear != 0)),
+        "us_table_forces_in_loop": median_us(loop(forces_body), (st,), max(3, a.repeats // 10),
+                                             per=100),
+        "us_criterion_in_loop": median_us(loop(crit_body), (st,), max(3, a.repeats // 10),
+                                          per=100),
+        "us_build": median_us(build, (st,), max(5, a.repeats // 5)),
+        "us_remap": median_us(remap, (st, table), max(5, a.repeats // 5)),
         "us_rebuild": median_us(rebuild, (st,), max(5, a.repeats // 5)),
         "us_step_in_loop": median_us(steps, (st,), max(3, a.repeats // 10), per=100),
     }

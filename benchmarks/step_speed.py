@@ -1,6 +1,6 @@
 """Microseconds per step for scenario 1's and scenario 7's full-size systems (one simulation).
 
-    python benchmarks/step_speed.py [--dtype float32] [--repeats 5] [--steps 1000]
+    python benchmarks/step_speed.py [--dtype float32] [--repeats 5] [--steps 1000] [--no-lammps]
 
 Method: pack the paper's column (about 1300 disks + 40 ground disks), start the scenario's flow
 and run a warm-up (compilation plus ``--warmup`` s of flow, so that contacts, rebuilds and bonds
@@ -8,17 +8,23 @@ are active), then time ``--repeats`` compiled chunks of ``--steps`` steps each a
 median. Scenario 7 starts with the column bonded (everything bonded), so the bond law is
 exercised on every contact. Rebuilds happen inside the timed chunks whenever the neighbour
 criterion asks for them; their count is reported. Peak memory is the process's maximum resident
-set size. The last line printed is one JSON object.
+set size. The peer, LAMMPS on the same system (``../shared/peers/lammps_speed.sh``, 1 and 2 MPI
+ranks), is measured in the same run after snowjax when ``lmp`` is installed (null otherwise).
+The last line printed is one JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import shutil
 import statistics
+import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -72,11 +78,32 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
         "particles": n,
         "flowing": int(np.sum(np.asarray(col.system.mobile))),
         "pair_capacity": int(runner.state.neighbors.idx.shape[1]),
+        "row_capacity": runner.state.neighbors.row_capacity,
+        "reverse_capacity": runner.state.neighbors.reverse_capacity,
         "rebuilds_per_1000_steps": round(1000 * statistics.median(rebuilds) / steps, 1),
         "bonds": obs.bonds,
         "contacts": obs.contacts,
         "compile_s": round(compile_s, 2),
     }
+
+
+PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "peers" / "lammps_speed.sh"
+
+
+def lammps(steps: int) -> dict:
+    """LAMMPS's us/step on 1 and 2 ranks from the shared peer script (nulls without ``lmp``)."""
+    none = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}
+    script = Path(os.environ.get("SNOWJAX_LAMMPS_SPEED", PEER))
+    if shutil.which("lmp") is None or not script.exists():
+        print("LAMMPS peer not measured: lmp or the peer script is missing "
+              "(apt-get install -y lammps openmpi-bin python3-numpy)", file=sys.stderr)
+        return none
+    out = subprocess.run(["bash", str(script), str(steps)], capture_output=True, text=True)
+    lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
+    if out.returncode != 0 or not lines:
+        print(f"LAMMPS peer failed: {out.stderr[-500:]}", file=sys.stderr)
+        return none
+    return json.loads(lines[-1])
 
 
 def main(argv=None):
@@ -87,6 +114,8 @@ def main(argv=None):
     ap.add_argument("--warmup", type=float, default=0.5, help="seconds of flow before timing")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenarios", default="1,7")
+    ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
+    ap.add_argument("--lammps-steps", type=int, default=20000)
     a = ap.parse_args(argv)
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -98,16 +127,25 @@ def main(argv=None):
               f"{r['bonds']:.0f} bonds", file=sys.stderr)
         results.append(r)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peer = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}
+    if not a.no_lammps:
+        peer = lammps(a.lammps_steps)
     first = results[0]
+    l1, l2 = peer.get("lammps_1rank_us_per_step"), peer.get("lammps_2rank_us_per_step")
     line = {
         "us_per_step": first["us_per_step"],
         "particles": first["particles"],
         "dtype": a.dtype,
         "particle_steps_per_s": first["particle_steps_per_s"],
         "peak_memory_mb": round(peak_mb, 1),
-        "lammps_1core_us_per_step": 174.0,
-        "lammps_2core_us_per_step": 106.0,
-        "speedup_vs_lammps_2core": round(106.0 / first["us_per_step"], 3),
+        "lammps_1rank_us_per_step": l1,
+        "lammps_2rank_us_per_step": l2,
+        # the older names of the same two figures (measured now, no longer copied from MODEL.md)
+        "lammps_1core_us_per_step": l1,
+        "lammps_2core_us_per_step": l2,
+        "speedup_vs_lammps_1rank": round(l1 / first["us_per_step"], 3) if l1 else None,
+        "speedup_vs_lammps_2core": round(l2 / first["us_per_step"], 3) if l2 else None,
+        "lammps_runs": {k: peer[k] for k in ("runs_1rank", "runs_2rank") if k in peer},
         "cpu_devices": len(jax.devices()),
         "scenarios": results,
     }

@@ -14,7 +14,8 @@ angular momentum exactly (the lever arms add up to d).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import functools
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
@@ -32,15 +33,16 @@ from .contact import (
 from .params import Config, Params
 from .state import ContactHistory, System
 
-__all__ = ["BOND_FLOOR", "PairResult", "pair_interactions", "safe_norm"]
+__all__ = ["BOND_FLOOR", "PairEnd", "PairResult", "PairTerms", "pair_interactions", "pair_law",
+           "safe_norm"]
 
 BOND_FLOOR = 1e-6
 """Bond states at or below this are set to 0 (broken); see :func:`pair_interactions`."""
 
 
-def safe_norm(v, eps):
-    """|v| along the last axis, with a finite gradient at v = 0."""
-    sq = jnp.sum(v * v, axis=-1)
+def safe_norm(x, y, eps):
+    """sqrt(x^2 + y^2) with a finite gradient at (0, 0), where it returns ``eps``."""
+    sq = x * x + y * y
     ok = sq > eps * eps
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), eps)
 
@@ -62,55 +64,130 @@ class PairResult(NamedTuple):
     overlap_ratio: object  # [C] overlap / min(r_i, r_j)
 
 
+class PairEnd(NamedTuple):
+    """One end of a batch of pairs: arrays of one shape (any), one entry per pair."""
+
+    vx: Any  # m s-1
+    vy: Any  # m s-1
+    omega: Any  # rad s-1
+    radius: Any  # m
+    mass: Any  # kg (per m of depth)
+    mobile: Any  # bool
+
+
+class PairTerms(NamedTuple):
+    """:func:`pair_law` output, components kept apart (shape of the pair batch)."""
+
+    history: ContactHistory
+    fx: Any  # force on i from j (contact + bond) [N]
+    fy: Any
+    torque_i: Any  # N m
+    torque_j: Any  # N m
+    touching: Any
+    active: Any
+    normal_force: Any
+    shear_force: Any
+    sliding: Any
+    overlap: Any
+    sigma: Any
+    tau: Any
+    overlap_ratio: Any
+
+
 def pair_interactions(position, velocity, omega, history: ContactHistory, pairs, system: System,
                       params: Params, config: Config, rule, displacement) -> PairResult:
-    """Evaluate every pair slot and advance its history by one time step.
+    """Evaluate every pair slot of a pair list and advance its history by one time step.
 
     Args:
       position [N,2] m, velocity [N,2] m s-1, omega [N] rad s-1: disks at time t (velocities at
         t - dt/2, leapfrog). history: ContactHistory [C]. pairs [2, C] int (index N = empty).
       rule: a bond rule (:mod:`snowjax.rules`).
     """
-    dt = config.dt
-    dtype = position.dtype
     n = position.shape[0]
     i, j = pairs[0], pairs[1]
-    valid = i < n
-    # One gather per pair end of all per-disk data: far fewer kernels than one gather per
-    # field (on CPU each kernel launch costs a few microseconds).
-    packed = jnp.concatenate(
-        [position, velocity, omega[:, None], system.radius[:, None], system.mass[:, None],
-         system.mobile[:, None].astype(dtype)], axis=1)
-    packed = jnp.concatenate([packed, packed[:1]], axis=0)  # row n: harmless padding target
-    a, b = packed[i], packed[j]
-    pos_i, pos_j = a[:, 0:2], b[:, 0:2]
-    vel_i, vel_j = a[:, 2:4], b[:, 2:4]
-    om_i, om_j = a[:, 4], b[:, 4]
-    r_i, r_j = a[:, 5], b[:, 5]
-    m_i, m_j = a[:, 6], b[:, 6]
-    mob_i, mob_j = a[:, 7] > 0.5, b[:, 7] > 0.5
-    ground = ~(mob_i & mob_j)
+    ic, jc = jnp.where(i < n, i, 0), jnp.where(j < n, j, 0)
 
-    branch = displacement(pos_i, pos_j)
-    dist = safe_norm(branch, 1e-9)
-    nrm = branch / dist[:, None]
-    tan = jnp.stack([-nrm[:, 1], nrm[:, 0]], axis=-1)
-    overlap = r_i + r_j - dist
+    def end(k):
+        return PairEnd(velocity[k, 0], velocity[k, 1], omega[k], system.radius[k],
+                       system.mass[k], system.mobile[k])
+
+    branch = displacement(position[ic], position[jc])
+    t = pair_law(branch[:, 0], branch[:, 1], end(ic), end(jc), i < n, history, params, config,
+                 rule)
+    return PairResult(t.history, jnp.stack([t.fx, t.fy], axis=-1), t.torque_i, t.torque_j, branch,
+                      t.touching, t.active, t.normal_force, t.shear_force, t.sliding, t.overlap,
+                      t.sigma, t.tau, t.overlap_ratio)
+
+
+def pair_law(bx, by, a: PairEnd, b: PairEnd, valid, history: ContactHistory, params: Params,
+             config: Config, rule, stage=None) -> PairTerms:
+    """The contact and bond law of a batch of pairs (i, j), elementwise over any shape.
+
+    Args:
+      bx, by: branch vector x_i - x_j (minimum image) [m]; a, b: the ends i and j; valid: False
+        for padding; history: the pairs' ContactHistory. Returns the force on i (minus that on
+        j), both torques and the advanced history.
+      stage: optional ``stage(fn, *operands) -> fn(*operands)`` that runs the law's first two
+        stages (kinematics, loads); the table step passes one that computes each stage into
+        buffers (see ``snowjax.step``). Values are unchanged.
+    """
+    run = stage or (lambda fn, *args: fn(*args))
+    kin = run(_kinematics, bx, by, a, b)
+    loads = run(functools.partial(_loads, config=config, rule=rule), kin, a, b, valid, history,
+                params)
+    return _outputs(kin, loads, a, b, valid, bx.dtype)
+
+
+class _Kinematics(NamedTuple):
+    nx: Any
+    ny: Any
+    overlap: Any
+    v_n: Any
+    v_t: Any
+
+
+class _Loads(NamedTuple):
+    fn: Any
+    fs: Any
+    fs_spring: Any
+    sliding: Any
+    kept: Any
+    bond: Any
+    fb_n: Any
+    fb_s: Any
+    m_b: Any
+    sigma: Any
+    tau: Any
+
+
+def _kinematics(bx, by, a: PairEnd, b: PairEnd) -> _Kinematics:
+    dist = safe_norm(bx, by, 1e-9)
+    nx, ny = bx / dist, by / dist
+    tx, ty = -ny, nx
+    overlap = a.radius + b.radius - dist
+    arm_i = a.radius - 0.5 * overlap
+    arm_j = b.radius - 0.5 * overlap
+    spin = arm_i * a.omega + arm_j * b.omega
+    vrx = (a.vx - b.vx) - spin * tx
+    vry = (a.vy - b.vy) - spin * ty
+    return _Kinematics(nx, ny, overlap, vrx * nx + vry * ny, vrx * tx + vry * ty)
+
+
+def _loads(kin: _Kinematics, a: PairEnd, b: PairEnd, valid, history: ContactHistory,
+           params: Params, config: Config, rule) -> _Loads:
+    dt = config.dt
+    r_i, r_j = a.radius, b.radius
+    m_i, m_j = a.mass, b.mass
+    ground = ~(a.mobile & b.mobile)
+    overlap, v_n, v_t = kin.overlap, kin.v_n, kin.v_t
     touching = (overlap > 0) & valid
-    arm_i = r_i - 0.5 * overlap
-    arm_j = r_j - 0.5 * overlap
-
-    v_rel = (vel_i - vel_j) - (arm_i * om_i + arm_j * om_j)[:, None] * tan
-    v_n = jnp.sum(v_rel * nrm, axis=-1)
-    v_t = jnp.sum(v_rel * tan, axis=-1)
-
     # --- linear contact ---------------------------------------------------------------------
     k_n = normal_stiffness(r_i, r_j, params.youngs_modulus)
     k_s = shear_stiffness(k_n, params.stiffness_ratio)
     if config.ground_damping_mass == "harmonic":
         m_c = reduced_mass(m_i, m_j)
     else:  # "ball": the mobile disk's own mass against the fixed ground
-        m_c = jnp.where(ground, jnp.where(mob_i, m_i, m_j), reduced_mass(m_i, m_j))
+        m_c = jnp.where(ground, jnp.where(a.mobile, m_i, m_j), reduced_mass(m_i, m_j))
     fn_spring = jnp.where(touching, normal_spring_force(overlap, k_n), 0.0)
     fn_damp = -dashpot_coefficient(params.damping_normal, m_c, k_n) * v_n
     fn = jnp.where(touching, fn_spring + fn_damp, 0.0)
@@ -129,7 +206,7 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     # --- parallel bond ----------------------------------------------------------------------
     geom = bond_geometry(r_i, r_j, params.bond_youngs_modulus, params.stiffness_ratio)
     fb_n, fb_s, m_b = bond_increment(history.bond_normal, history.bond_shear, history.bond_moment,
-                                     geom, v_n, v_t, om_i, om_j, dt)
+                                     geom, v_n, v_t, a.omega, b.omega, dt)
     sigma, tau = bond_stresses(fb_n, fb_s, m_b, geom)
     sigma_b = params.bond_strength
     tau_b = params.shear_strength_ratio * params.bond_strength
@@ -145,26 +222,35 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
     kept = jnp.where(kept > BOND_FLOOR, kept, 0.0)
     formed = jnp.where(formed > BOND_FLOOR, formed, 0.0)
     bond = jnp.maximum(kept, formed)
+    return _Loads(fn, fs, fs_spring, sliding, kept, bond, fb_n, fb_s, m_b, sigma, tau)
+
+
+def _outputs(kin: _Kinematics, ld: _Loads, a: PairEnd, b: PairEnd, valid, dtype) -> PairTerms:
+    nx, ny, overlap = kin.nx, kin.ny, kin.overlap
+    tx, ty = -ny, nx
+    touching = (overlap > 0) & valid
+    arm_i = a.radius - 0.5 * overlap
+    arm_j = b.radius - 0.5 * overlap
+    kept, bond = ld.kept, ld.bond
     # Forces applied now: the surviving fraction of the beam. The stored beam load is rescaled
     # so that a newly formed fraction starts from zero load.
-    fb_n_now, fb_s_now, m_b_now = kept * fb_n, kept * fb_s, kept * m_b
+    fb_n_now, fb_s_now, m_b_now = kept * ld.fb_n, kept * ld.fb_s, kept * ld.m_b
     live = bond > 0.0  # i.e. > BOND_FLOOR: kept / bond stays finite, and so do its derivatives
     scale = jnp.where(live, kept / jnp.where(live, bond, 1.0), 0.0)
     new_history = ContactHistory(
-        shear=fs_spring,
+        shear=ld.fs_spring,
         bond=bond.astype(dtype),
-        bond_normal=(scale * fb_n).astype(dtype),
-        bond_shear=(scale * fb_s).astype(dtype),
-        bond_moment=(scale * m_b).astype(dtype),
+        bond_normal=(scale * ld.fb_n).astype(dtype),
+        bond_shear=(scale * ld.fb_s).astype(dtype),
+        bond_moment=(scale * ld.m_b).astype(dtype),
     )
-
-    f_normal = fn + fb_n_now
-    f_shear = fs + fb_s_now
-    force = f_normal[:, None] * nrm + f_shear[:, None] * tan
-    force = jnp.where(valid[:, None], force, 0.0)
+    f_normal = ld.fn + fb_n_now
+    f_shear = ld.fs + fb_s_now
+    fx = jnp.where(valid, f_normal * nx + f_shear * tx, 0.0)
+    fy = jnp.where(valid, f_normal * ny + f_shear * ty, 0.0)
     torque_i = jnp.where(valid, -arm_i * f_shear + m_b_now, 0.0)
     torque_j = jnp.where(valid, -arm_j * f_shear - m_b_now, 0.0)
     active = touching | (bond > 0)
-    return PairResult(new_history, force, torque_i, torque_j, branch, touching, active, fn, fs,
-                      sliding, jnp.where(valid, overlap, 0.0), sigma, tau,
-                      jnp.where(valid, overlap / jnp.minimum(r_i, r_j), 0.0))
+    return PairTerms(new_history, fx, fy, torque_i, torque_j, touching, active, ld.fn, ld.fs,
+                     ld.sliding, jnp.where(valid, overlap, 0.0), ld.sigma, ld.tau,
+                     jnp.where(valid, overlap / jnp.minimum(a.radius, b.radius), 0.0))

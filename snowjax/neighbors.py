@@ -1,113 +1,44 @@
-"""Neighbour lists on jax-md's ``partition``, a rebuild criterion, and history remapping.
+"""When to rebuild the contact table, and history remapping between pair lists.
 
-The list is jax-md's cell-list ``OrderedSparse`` list (pairs i < j, cutoff 2 r_max + skin) with
-ground-ground pairs masked out. jax-md's own ``update`` rebuilds when any disk moved more than
-half the skin since the last build. In an avalanche the whole column translates at up to
-~30 m/s, so that absolute criterion would rebuild every few steps even though neighbours hardly
-move relative to each other. snowjax instead rebuilds on a *relative* criterion, exact for pair
-detection:
+The contact table (:mod:`snowjax.table`) lists the pairs with d < r_i + r_j + skin at its
+build. An absolute criterion (rebuild when any disk moved more than half the skin, as jax-md
+does) would rebuild every few steps in an avalanche, whose whole column translates at up to
+~30 m/s while neighbours hardly move relative to each other. snowjax rebuilds on a *relative*
+criterion, exact for pair detection:
 
-* At a build, disks are binned into horizontal bands of height >= cutoff; each step the
+* At a build, disks are binned into horizontal bands of height >= 2 r_max + skin; each step the
   displacement since the build, Delta_i, is split into the mean x-displacement of its band D_b
   and a residual r_i.
-* A pair that was not listed had |d_0| > cutoff; it can touch only if |Delta_i - Delta_j| >
-  skin. For disks in the same or adjacent bands |Delta_i - Delta_j| <= 2 max|r| +
-  max_adjacent |D_b - D_b'|; disks two or more bands apart must also close a vertical gap >= skin,
-  which only the residuals can do. So no contact is missed while
+* A pair that was not listed had d_0 > r_i + r_j + skin; it can touch only if
+  |Delta_i - Delta_j| > skin. For disks in the same or adjacent bands |Delta_i - Delta_j| <=
+  2 max|r| + max_adjacent |D_b - D_b'|; disks two or more bands apart must also close a
+  vertical gap >= skin, which only the residuals can do. So no contact is missed while
   ``criterion = 2 max|r| + max_adjacent |D_b - D_b'| < skin``.
 
 The rebuild is forced when ``criterion >= (1 - rebuild_safety) * skin``; exceeding the skin is
 flagged (:class:`snowjax.state.ErrorCode` STALE_NEIGHBORS) and the run retries from its last good
-state. After a rebuild the per-contact history is carried to the new slots by matching pair keys
-(sorted search), and contacts or bonds that fell out of the list are flagged, never dropped
-silently. Overflow of the list is flagged by jax-md and handled by reallocation on the host.
+state. :func:`remap_history` carries history between any two pair lists by pair identity (a
+stored file's pair slots onto a new table); contacts or bonds that fall out are flagged, never
+dropped silently.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-
 import jax
 import jax.numpy as jnp
-from jax_md import partition
 
-from .params import Config
-from .space import strip
 from .state import ContactHistory, ErrorCode
 
-__all__ = ["NeighborBuilder", "neighbor_builder", "remap_history", "displacement_criterion"]
-
-
-@dataclasses.dataclass(frozen=True)
-class NeighborBuilder:
-    neighbor_fn: object
-    y_offset: float
-    band_height: float
-    n_bands: int
-    n_total: int
-    n_mobile: int
-
-    def offset(self, position):
-        return position + jnp.array([[0.0, self.y_offset]], position.dtype)
-
-    def allocate(self, position, extra_capacity: int = 0):
-        # jax-md relies on implicit rank promotion internally; allow it just for its calls.
-        with jax.numpy_rank_promotion("allow"):
-            return self.neighbor_fn.allocate(self.offset(position), extra_capacity=extra_capacity)
-
-    def rebuild(self, position, nbrs):
-        """Unconditional rebuild (inside jit) keeping the allocated capacity."""
-        p = self.offset(position)
-        # jax-md rebuilds when the displacement from the reference exceeds dr_threshold / 2 = 0:
-        # moving the reference away by 1 m forces it.
-        far = dataclasses.replace(nbrs, reference_position=p + jnp.array([[0.0, 1.0]], p.dtype))
-        with jax.numpy_rank_promotion("allow"):
-            return self.neighbor_fn.update(p, far)
-
-    def bands(self, position):
-        b = jnp.floor((position[:, 1] + self.y_offset) / self.band_height).astype(jnp.int32)
-        return jnp.clip(b, 0, self.n_bands - 1)
-
-
-@functools.lru_cache(maxsize=32)
-def neighbor_builder(config: Config, n_total: int, n_mobile: int) -> NeighborBuilder:
-    """Neighbour-list functions for a configuration, built once per process and cached.
-
-    Caching matters: jax-md's NeighborList carries static fields, and lists from two separately
-    built ``neighbor_fn`` objects are different PyTree types (MODEL.md).
-    """
-    space = strip(config.length)
-    cutoff = config.cutoff
-    y_offset = config.ground_radius + cutoff
-    y_box = y_offset + 2.0 * config.height + 1.0
-    box = jnp.array([config.length, y_box])
-
-    def mask_ground_pairs(idx):
-        # idx [N, M] candidate neighbours of each disk; ground disks are the last ones.
-        row = jnp.arange(idx.shape[0])[:, None]
-        both_ground = (row >= n_mobile) & (idx >= n_mobile) & (idx < n_total)
-        return jnp.where(both_ground, n_total, idx)
-
-    fn = partition.neighbor_list(
-        space.displacement,
-        box,
-        r_cutoff=cutoff,
-        dr_threshold=0.0,
-        capacity_multiplier=config.capacity_multiplier,
-        custom_mask_function=mask_ground_pairs,
-        format=partition.OrderedSparse,
-    )
-    band_height = cutoff
-    n_bands = int(y_box / band_height) + 2
-    return NeighborBuilder(fn, y_offset, band_height, n_bands, n_total, n_mobile)
+__all__ = ["remap_history", "displacement_criterion", "pair_keys"]
 
 
 def pair_keys(pairs, n_total: int):
-    i, j = pairs[0].astype(jnp.int32), pairs[1].astype(jnp.int32)
-    valid = i < n_total
+    """A key per slot that names the pair whichever end comes first (empty slots: int max)."""
+    a, b = pairs[0].astype(jnp.int32), pairs[1].astype(jnp.int32)
+    valid = (a < n_total) & (b < n_total)
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
     big = jnp.iinfo(jnp.int32).max
-    return jnp.where(valid, i * (n_total + 1) + j, big), valid
+    return jnp.where(valid, lo * (n_total + 1) + hi, big), valid
 
 
 def remap_history(old_pairs, old_history: ContactHistory, new_pairs, n_total: int,

@@ -127,7 +127,9 @@ class Config:
       density: particle density [kg m-3].
       dt: time step [s]; must be below :func:`snowjax.stability.critical_time_step`.
       skin: neighbour-list skin [m]; cutoff = 2 r_max + skin.
-      capacity_multiplier: neighbour-list head room on allocation.
+      capacity_multiplier: head room of the contact table's cells on allocation (factor).
+      row_headroom: slots added to the fullest row of the contact table on allocation; a row
+        that fills up later is reallocated (one recompile).
       dp_mode: PFC dashpot mode. 0: full normal and shear dashpots; 1: normal dashpot may not
         make the total normal force tensile; 2: as 0, but the shear dashpot is inactive while the
         contact slides; 3: both restrictions. Default 2: the normal dashpot is complete, so a
@@ -158,6 +160,7 @@ class Config:
     dt: float = 1.0e-4
     skin: float = 0.024
     capacity_multiplier: float = 1.5
+    row_headroom: int = 1
     dp_mode: int = 2
     ground_damping_mass: str = "harmonic"
     dtype: str = "float32"
@@ -189,6 +192,9 @@ class Config:
                 f"Config.length ({self.length} m) must be an integer multiple of the ground-disk "
                 f"diameter 2 r_g = {2 * self.ground_radius} m so that the ground row is periodic"
             )
+        if not (isinstance(self.row_headroom, int) and self.row_headroom >= 0):
+            raise ParameterError(
+                f"Config.row_headroom must be a non-negative integer, got {self.row_headroom!r}")
         if self.dp_mode not in _DP_MODES:
             raise ParameterError(f"Config.dp_mode must be one of {_DP_MODES}, got {self.dp_mode}")
         if self.ground_damping_mass not in _GROUND_MASS:

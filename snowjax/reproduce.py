@@ -532,7 +532,7 @@ def _member_result(job: Job, engine, params, m: int, res: dict, wall: float):
     system = engine.system
     p = type(params)(*(float(np.ravel(v)[m]) for v in params))
     series = np.asarray(res["series"], float)
-    pairs = np.asarray(st.neighbors.idx)
+    pairs = np.asarray(st.pairs)
     return RunResult(
         spec=job.spec, sigma_ref=float(engine.sigma_ref), params=p,
         times=np.asarray(res["times"], float), kinetic_energy=series[:, 0],
@@ -543,7 +543,7 @@ def _member_result(job: Job, engine, params, m: int, res: dict, wall: float):
         packing_volume_fraction=engine.column.packing_volume_fraction,
         final_position=np.asarray(st.position), final_radius=np.asarray(system.radius),
         final_mobile=np.asarray(system.mobile), final_pairs=pairs,
-        final_bond=np.asarray(st.history.bond), reallocations=engine.reallocations,
+        final_bond=np.asarray(st.pair_history.bond), reallocations=engine.reallocations,
         frames=int(res["frames"]),
         final_state=WarmStart.of(st, system.radius))
 

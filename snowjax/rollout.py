@@ -24,11 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .neighbors import remap_history
 from .state import ErrorCode, State, describe_error
 from .step import Simulator, kinetic_energy
+from .table import remap_table_history
 
-__all__ = ["SimulationError", "Runner", "Observation", "steady_state", "SteadyState"]
+__all__ = ["SimulationError", "Runner", "Observation", "observe", "steady_state", "SteadyState"]
 
 
 class SimulationError(RuntimeError):
@@ -48,18 +48,22 @@ class Observation(NamedTuple):
     contacts: int  # touching pairs
 
 
-def _observe(state: State, sim: Simulator):
-    sys_ = sim.system
-    m = jnp.where(sys_.mobile, sys_.mass, 0.0)
+def observe(state: State, system) -> tuple:
+    """(kinetic energy, mean v_x, max v_x, bond count, contact count) of one State (jit-able).
+
+    Bonds and contacts count each pair once (the upper view of the contact table).
+    """
+    m = jnp.where(system.mobile, system.mass, 0.0)
     vx = state.velocity[:, 0]
     n = state.position.shape[0]
-    valid = state.neighbors.idx[0] < n
+    valid = state.pairs[0] < n
+    h = state.pair_history
     return (
-        kinetic_energy(state, sys_),
+        kinetic_energy(state, system),
         jnp.sum(m * vx) / jnp.sum(m),
-        jnp.max(jnp.where(sys_.mobile, vx, -jnp.inf)),
-        jnp.sum(jnp.where(valid, state.history.bond, 0.0)),
-        jnp.sum(valid & (state.history.shear != 0)),
+        jnp.max(jnp.where(system.mobile, vx, -jnp.inf)),
+        jnp.sum(jnp.where(valid, h.bond, 0.0)),
+        jnp.sum(valid & (h.shear != 0)),
     )
 
 
@@ -72,7 +76,7 @@ def make_chunk(sim: Simulator, n_steps: int):
             return s, s.error
 
         state, errors = jax.lax.scan(body, state, None, length=n_steps)
-        return state, errors, _observe(state, sim)
+        return state, errors, observe(state, sim.system)
 
     return jax.jit(chunk)
 
@@ -110,8 +114,7 @@ class Runner:
         self.reallocations += 1
         builder = self.sim.builder
         nbrs = builder.allocate(state.position, extra_capacity=self.extra_capacity)
-        n = state.position.shape[0]
-        history, _ = remap_history(state.neighbors.idx, state.history, nbrs.idx, n)
+        history, _ = remap_table_history(state.neighbors, state.history, nbrs)
         return state._replace(
             neighbors=nbrs, history=history, displacement=jnp.zeros_like(state.displacement),
             band=builder.bands(state.position), error=jnp.zeros((), jnp.int32),

@@ -111,8 +111,8 @@ class WarmStart(NamedTuple):
         """The host copy of a simulator State (one member) of a column with disk ``radius``."""
         return cls(position=np.asarray(state.position), velocity=np.asarray(state.velocity),
                    angular_velocity=np.asarray(state.angular_velocity),
-                   radius=np.asarray(radius), pairs=np.asarray(state.neighbors.idx),
-                   history=ContactHistory(*(np.asarray(h) for h in state.history)),
+                   radius=np.asarray(radius), pairs=np.asarray(state.pairs),
+                   history=ContactHistory(*(np.asarray(h) for h in state.pair_history)),
                    time=float(state.time))
 
 
@@ -170,10 +170,10 @@ def make_params(spec: RunSpec, total_mass: float) -> tuple[Params, float]:
 def snapshot(state, system, params, config, rule):
     """A coarse-graining snapshot of the current state (forces as seen by the next step)."""
     space = strip(config.length)
+    pairs = state.pairs
     res = pair_interactions(state.position, state.velocity, state.angular_velocity,
-                            state.history, state.neighbors.idx, system, params, config, rule,
+                            state.pair_history, pairs, system, params, config, rule,
                             space.displacement)
-    pairs = state.neighbors.idx
     return cg.Snapshot(
         positions=state.position, velocities=state.velocity, masses=system.mass,
         radii=system.radius, pair_i=pairs[0], pair_j=pairs[1], force=res.force,
@@ -269,7 +269,8 @@ def warm_state(sim, ws: WarmStart, system, cfg: Config, engine_neighbors):
     state = sim.init_fn(position, ws.velocity, ws.angular_velocity, neighbors=nbrs)
     old = ContactHistory(*(jnp.asarray(h, dtype) for h in ws.history))
     n = int(radius.shape[0])
-    history, err = remap_history(jnp.asarray(ws.pairs), old, state.neighbors.idx, n)
+    flat, err = remap_history(jnp.asarray(ws.pairs), old, state.neighbors.idx, n)
+    history = ContactHistory(*(h.reshape(state.neighbors.nbr.shape) for h in flat))
     if int(err) != 0:
         raise ValueError("warm_start: a bonded pair of the warm state is missing from the new "
                          "neighbour list")
@@ -376,8 +377,8 @@ def run(spec: RunSpec, progress: bool = True, *, schedule=None,
         wall_time=_time.perf_counter() - wall0, steps=runner.step, n_mobile=column.n_mobile,
         packing_volume_fraction=column.packing_volume_fraction,
         final_position=np.asarray(st.position), final_radius=np.asarray(system.radius),
-        final_mobile=np.asarray(system.mobile), final_pairs=np.asarray(st.neighbors.idx),
-        final_bond=np.asarray(st.history.bond), reallocations=runner.reallocations,
+        final_mobile=np.asarray(system.mobile), final_pairs=np.asarray(st.pairs),
+        final_bond=np.asarray(st.pair_history.bond), reallocations=runner.reallocations,
         frames=len(frames),
         final_state=WarmStart.of(st, system.radius),
     )

@@ -75,11 +75,11 @@ def initial_velocity(position, mobile, start: Start, config: Config):
 def bond_all_contacts(state: State, system: System, length: float) -> State:
     """Bond every touching pair of flowing disks (initially bonded state)."""
 
-    pairs = state.neighbors.idx
+    nbr = state.neighbors.nbr  # [K, R]: every pair once, in its owner's row
     n = state.position.shape[0]
-    i, j = pairs[0], pairs[1]
-    valid = i < n
-    ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+    valid = nbr < n
+    jc = jnp.where(valid, nbr, 0)
+    ic = jnp.broadcast_to(jnp.arange(nbr.shape[1]), nbr.shape)
     branch = strip(length).displacement(state.position[ic], state.position[jc])
     dist = jnp.sqrt(jnp.sum(branch**2, axis=-1))
     touching = valid & (dist < system.radius[ic] + system.radius[jc])

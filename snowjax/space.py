@@ -18,6 +18,7 @@ __all__ = ["StripSpace", "strip"]
 class StripSpace(NamedTuple):
     displacement: callable
     shift: callable
+    wrap: callable  # minimum image of an x difference [m]
 
 
 def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
@@ -53,4 +54,4 @@ def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
     def shift(R, dR, **unused):
         return jnp.stack([wrap_x(R[..., 0] + dR[..., 0]), R[..., 1] + dR[..., 1]], axis=-1)
 
-    return StripSpace(displacement, shift)
+    return StripSpace(displacement, shift, wrap_dx)

@@ -1,8 +1,10 @@
 """PyTree state of a simulation and the particle system it runs on.
 
-Shapes: N = flowing disks + ground disks (flowing first, ground last), C = neighbour-list
-capacity (pair slots). Pair slot k joins disks ``pairs[0, k] < pairs[1, k]``; empty slots hold
-index N in both rows.
+Shapes: N = flowing disks + ground disks (flowing first, ground last); the contact table
+(:mod:`snowjax.table`) has K slots for each of R rows (one row per disk up to the last flowing
+one), so per-contact history is [K, R]. Its pair-list view ``State.pairs`` [2, C = K R] joins
+disks ``pairs[0, c] < pairs[1, c]`` (each pair once; empty slots hold index N in both rows) and
+``State.pair_history`` is the history aligned with it.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ class System(NamedTuple):
 
 
 class ContactHistory(NamedTuple):
-    """Per-pair-slot history [C]: it lives with the contact and survives neighbour rebuilds.
+    """Per-contact history ([K, R] in a State, [C] in a pair list): it lives with the contact
+    and survives neighbour rebuilds.
 
     shear: linear-contact shear spring force F_s [N] along the tangent t = (-n_y, n_x).
     bond: bond state in [0, 1] (exact rule: 0 or 1).
@@ -48,8 +51,8 @@ class ContactHistory(NamedTuple):
     bond_moment: Any
 
     @classmethod
-    def zeros(cls, capacity: int, dtype) -> ContactHistory:
-        z = jnp.zeros((capacity,), dtype)
+    def zeros(cls, shape, dtype) -> ContactHistory:
+        z = jnp.zeros(shape, dtype)
         return cls(z, z, z, z, z)
 
 
@@ -57,8 +60,9 @@ class State(NamedTuple):
     """Dynamic state.
 
     position [N,2] m (x in [0, L)); velocity [N,2] m s-1 (at the half step, leapfrog);
-    angular_velocity [N] rad s-1; history: ContactHistory [C]; neighbors: jax-md NeighborList
-    (``neighbors.idx`` [2, C] are the pair slots); displacement [N,2] m since the last rebuild
+    angular_velocity [N] rad s-1; history: ContactHistory [K, R]; neighbors: the
+    :class:`snowjax.table.ContactTable` (``neighbors.idx`` [2, C] its pair-list view);
+    displacement [N,2] m since the last rebuild
     (unwrapped); band [N] int32 height band of each disk at the last rebuild; time [] s;
     step [] int; error [] int32 bit set of :class:`ErrorCode`; criterion [] m, the largest
     neighbour-list displacement criterion seen since the last check; rebuilds [] int32, the
@@ -80,7 +84,13 @@ class State(NamedTuple):
 
     @property
     def pairs(self):
+        """[2, C] pair-list view of the contact table: each pair once, lower index first."""
         return self.neighbors.idx
+
+    @property
+    def pair_history(self) -> ContactHistory:
+        """The history [C] aligned with :attr:`pairs` (both copies of a pair are equal)."""
+        return ContactHistory(*(h.reshape(h.shape[:-2] + (-1,)) for h in self.history))
 
 
 class ErrorCode:

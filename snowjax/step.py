@@ -7,8 +7,11 @@ Integration is PFC's central-difference (leapfrog) scheme: velocities live at ha
 and likewise for rotation with I = m r^2 / 2. Ground disks never move. Forces at t use positions
 at t and velocities at t - dt/2 (dashpots and incremental springs), as in PFC.
 
-Each step first checks the neighbour criterion (:mod:`snowjax.neighbors`) and rebuilds the list
-with ``lax.cond`` when needed, carrying the contact history over. Failures are flags in
+Forces come from the contact table (:mod:`snowjax.table`): each disk evaluates the pairs of its
+own row, every pair in the canonical order (lower index first) so that the copies of a pair in
+both rows are bitwise equal, and sums its row; no scatter. Each step first checks the neighbour
+criterion (:mod:`snowjax.neighbors`) and rebuilds the table with ``lax.cond`` when needed,
+carrying the contact history over. Failures are flags in
 ``State.error`` that the host checks between compiled chunks (see :mod:`snowjax.rollout`).
 """
 
@@ -18,12 +21,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .forces import pair_interactions
-from .neighbors import NeighborBuilder, displacement_criterion, neighbor_builder, remap_history
+from .forces import PairEnd, pair_law
+from .neighbors import displacement_criterion
 from .params import Config
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
+from .table import TableBuilder, remap_table_history, table_builder
 
 __all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild"]
 
@@ -32,7 +37,7 @@ class Simulator(NamedTuple):
     init_fn: callable
     step_fn: callable
     rebuild_fn: callable
-    builder: NeighborBuilder
+    builder: TableBuilder
     system: System
     config: Config
 
@@ -56,9 +61,12 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     """Build the pure functions of a simulation.
 
     ``init_fn(position, velocity, omega=None, bonded=False, extra_capacity=0) -> State`` runs on
-    the host (it allocates the neighbour list). ``step_fn(state, params) -> State`` is pure and
-    jit-able; ``params`` is a :class:`snowjax.params.Params` or a schedule (anything with
-    ``.at(time) -> Params``). ``rebuild_fn(state) -> State`` forces a neighbour rebuild.
+    the host (it allocates the contact table). ``step_fn(state, params, token=None) -> State``
+    is pure and jit-able; ``params`` is a :class:`snowjax.params.Params` or a schedule
+    (anything with ``.at(time) -> Params``); ``token``, any int >= 0 (default: the state's
+    step), only drives the compiler barriers of the pair law: under ``vmap`` pass an unbatched
+    one (``in_axes=None``), or the barriers become selects and the step runs slower.
+    ``rebuild_fn(state) -> State`` forces a neighbour rebuild.
 
     ``auto_rebuild=False`` leaves the rebuild to the caller: ``step_fn`` still records the
     criterion and flags a stale list, but never rebuilds. Batched drivers need this: under
@@ -67,8 +75,9 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     :func:`needs_rebuild`.
     """
     n = int(system.radius.shape[0])
-    n_mobile = int(jnp.sum(system.mobile))
-    builder = neighbor_builder(config, n, n_mobile)
+    builder = table_builder(config, np.asarray(system.radius), np.asarray(system.mass),
+                            np.asarray(system.mobile))
+    n_rows = builder.n_rows
     space = strip(config.length)
     dtype = jnp.dtype(config.dtype)
     dt = config.dt
@@ -77,7 +86,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
 
     def rebuild(state: State, touching_old=None) -> State:
         nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
-        history, err = remap_history(state.neighbors.idx, state.history, nbrs.idx, n, touching_old)
+        history, err = remap_table_history(state.neighbors, state.history, nbrs, touching_old)
         err = err | jnp.where(nbrs.did_buffer_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0)
         return state._replace(
             neighbors=nbrs,
@@ -94,9 +103,8 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         velocity = jnp.asarray(velocity, dtype)
         omega = jnp.zeros((n,), dtype) if omega is None else jnp.asarray(omega, dtype)
         nbrs = builder.allocate(position, extra_capacity) if neighbors is None else neighbors
-        capacity = nbrs.idx.shape[1]
         if history is None:
-            history = ContactHistory.zeros(capacity, dtype)
+            history = ContactHistory.zeros(nbrs.nbr.shape, dtype)
         err = jnp.where(nbrs.did_buffer_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
         return State(
             position=position,
@@ -113,7 +121,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             rebuilds=jnp.zeros((), jnp.int32),
         )
 
-    def step_fn(state: State, schedule) -> State:
+    def step_fn(state: State, schedule, token=None) -> State:
         params = schedule.at(state.time)
         # the criterion and the list only decide which pairs are looked at: not differentiated
         # (the sqrt in the criterion has an infinite derivative at zero displacement)
@@ -125,17 +133,12 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         if auto_rebuild:
             state = jax.lax.cond(crit >= trigger, rebuild, lambda s: s, state)
 
-        pairs = state.neighbors.idx
-        res = pair_interactions(state.position, state.velocity, state.angular_velocity,
-                                state.history, pairs, system, params, config, rule,
-                                space.displacement)
-        # one scatter-add of (F_x, F_y, torque) for both ends of every pair slot
-        idx = jnp.concatenate([pairs[0], pairs[1]])
-        ft = jnp.concatenate([
-            jnp.concatenate([res.force, res.torque_i[:, None]], axis=1),
-            jnp.concatenate([-res.force, res.torque_j[:, None]], axis=1)])
-        acc3 = jnp.zeros((n + 1, 3), dtype).at[idx].add(ft)[:n]
-        force, torque = acc3[:, :2], acc3[:, 2]
+        nbr = state.neighbors.nbr  # [K, R]
+        f_row, t_row, res = _table_forces(state, nbr, n_rows, system, params, config, rule,
+                                          space.wrap, state.step if token is None else token)
+        pad = n - n_rows
+        force = jnp.concatenate([f_row, jnp.zeros((pad, 2), dtype)]) if pad else f_row
+        torque = jnp.concatenate([t_row, jnp.zeros((pad,), dtype)]) if pad else t_row
 
         g = jnp.stack([params.gravity * jnp.sin(params.slope),
                        -params.gravity * jnp.cos(params.slope)]).astype(dtype)
@@ -147,7 +150,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         position = space.shift(state.position, dx)
 
         bad = ~(jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)))
-        runaway = jnp.max(res.overlap_ratio) > config.max_overlap_ratio
+        runaway = jnp.max(_row_reduce(res.overlap_ratio, jnp.maximum)) > config.max_overlap_ratio
         # a flowing disk below the ground-disk centres has gone through the ground row
         runaway = runaway | jnp.any(mobile & (position[:, 1] < 0.0))
         err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
@@ -163,3 +166,81 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         )
 
     return Simulator(init_fn, step_fn, rebuild, builder, system, config)
+
+
+def _table_forces(state: State, nbr, n_rows: int, system: System, params, config: Config, rule,
+                  wrap, token):
+    """Force [R, 2] and torque [R] on every rowed disk, and the PairTerms of the owned slots.
+
+    Slot (k, i) holds pair (i, j = nbr[k, i]), evaluated in the canonical order (lower index
+    first, so its history means the same as in a pair list). The owner adds its end of the
+    force; the other end's share is gathered through the reverse index.
+    """
+    n = state.position.shape[0]
+    table = state.neighbors
+    first = jnp.arange(n_rows)[None, :] < nbr  # the owner is the pair's lower index
+    cols = (state.position[:, 0], state.position[:, 1], state.velocity[:, 0],
+            state.velocity[:, 1], state.angular_velocity)
+    jc = jnp.minimum(nbr, n - 1)
+    others = [v[jc] for v in cols] + [table.nb_radius, table.nb_mass, table.nb_mobile]
+    mine = [v[None, :n_rows] for v in cols + (system.radius, system.mass, system.mobile)]
+    lo = [jnp.where(first, a, b) for a, b in zip(mine, others, strict=True)]
+    hi = [jnp.where(first, b, a) for a, b in zip(mine, others, strict=True)]
+    bx, by = wrap(lo[0] - hi[0]), lo[1] - hi[1]
+
+    def stage(fn, *args):  # each stage of the law computed once, into buffers
+        return _in_buffers(fn, token, *args)
+
+    res = pair_law(bx, by, PairEnd(*lo[2:]), PairEnd(*hi[2:]), nbr < n, state.history, params,
+                   config, rule, stage)
+    def shares(res):
+        return (jnp.where(first, res.fx, -res.fx),  # on the owner
+                jnp.where(first, res.fy, -res.fy),
+                jnp.where(first, res.torque_i, res.torque_j),
+                jnp.where(first, -res.fx, res.fx),  # on the other end
+                jnp.where(first, -res.fy, res.fy),
+                jnp.where(first, res.torque_j, res.torque_i))
+
+    own = _in_buffers(shares, token, res)
+    # the non-owner's share, gathered from the owner's slot (flat index k * R + j)
+    flat = table.rev_slot * n_rows + jnp.minimum(table.rev_row, n_rows - 1)
+    has = table.rev_row < n
+    back = [jnp.where(has, own[c].reshape(-1)[flat], 0.0) for c in (3, 4, 5)]
+    force_x, force_y, torque = (_row_reduce(own[c]) + _row_reduce(back[c])
+                                for c in range(3))
+    return jnp.stack([force_x, force_y], axis=1), torque, res
+
+
+def _row_reduce(v, op=jnp.add, axis=0):
+    """Reduce over the slot axis as elementwise ops on the rows (XLA's CPU backend fuses a
+    reduce over a leading axis with its producers without vectorising it)."""
+    parts = [jax.lax.index_in_dim(v, k, axis, keepdims=False) for k in range(v.shape[axis])]
+    out = parts[0]
+    for p in parts[1:]:
+        out = op(out, p)
+    return out
+
+
+def _in_buffers(fn, step, *args):
+    """``fn(*args)``, stored in buffers before any use.
+
+    XLA's CPU backend recomputes cheap elementwise chains inside every fusion that consumes
+    them; the pair law feeds a dozen such consumers. The operands of a conditional are
+    buffers, so passing the results through one whose predicate the compiler cannot evaluate
+    (``step >= 0``, always true) stops the recomputation (measured: docs/PERFORMANCE.md).
+    Under ``vmap`` with a batched step the conditional becomes a select: same values.
+    Differentiable: the tangent passes through unchanged.
+    """
+    return _barrier(fn(*args), step)
+
+
+@jax.custom_jvp
+def _barrier(x, step):
+    return jax.lax.cond(step >= 0, lambda v: v,
+                        lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), x)
+
+
+@_barrier.defjvp
+def _barrier_jvp(primals, tangents):
+    x, step = primals
+    return _barrier(x, step), tangents[0]

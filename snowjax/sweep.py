@@ -55,15 +55,16 @@ import numpy as np
 import xarray as xr
 
 from . import __version__
-from .neighbors import remap_history
 from .params import Params, cohesion_from_eta, reference_stress, validate_params
+from .rollout import observe as rollout_observe
 from .rollout import steady_state
 from .rules import make_rule
 from .run import RunSpec, coarse_grain_frames, snapshot
 from .setup import Column, bond_all_contacts, build_column, initial_velocity
 from .stability import check_time_step
 from .state import ErrorCode, describe_error
-from .step import kinetic_energy, needs_rebuild, simulator
+from .step import needs_rebuild, simulator
+from .table import remap_table_history
 
 __all__ = ["SweepSpec", "BatchEngine", "run_sweep", "run_queue", "sweep_to_dataset",
            "member_params"]
@@ -225,33 +226,24 @@ class BatchEngine:
         if key in self._chunks:
             return self._chunks[key]
         sim, system = self.sim, self.system
-        step = jax.vmap(sim.step_fn)
+        step = jax.vmap(sim.step_fn, in_axes=(0, 0, None))  # an unbatched barrier token
         need_fn = jax.vmap(lambda s: needs_rebuild(s, sim))
         rebuild = jax.vmap(sim.rebuild_fn)
 
         def observe(s):
-            m = jnp.where(system.mobile, system.mass, 0.0)
-            n = s.position.shape[0]
-            valid = s.neighbors.idx[0] < n
-            return jnp.stack([
-                kinetic_energy(s, system),
-                jnp.sum(m * s.velocity[:, 0]) / jnp.sum(m),
-                jnp.max(jnp.where(system.mobile, s.velocity[:, 0], -jnp.inf)),
-                jnp.sum(jnp.where(valid, s.history.bond, 0.0)),
-                jnp.sum(valid & (s.history.shear != 0)).astype(s.position.dtype),
-            ])
+            return jnp.stack([jnp.asarray(x, s.position.dtype) for x in rollout_observe(s, system)])
 
         def chunk(states, params):
-            def body(s, _):
+            def body(s, k):
                 need = need_fn(s) & (s.error == 0)
                 s = jax.lax.cond(jnp.any(need), lambda s: _select(need, rebuild(s), s),
                                  lambda s: s, s)
-                new = step(s, params)
+                new = step(s, params, k)
                 ok = new.error == 0
                 s = _select(ok, new, s)._replace(error=new.error)
                 return s, None
 
-            states, _ = jax.lax.scan(body, states, None, length=n_steps)
+            states, _ = jax.lax.scan(body, states, jnp.arange(n_steps, dtype=jnp.int32))
             return states, jax.vmap(observe)(states)
 
         mesh = self._mesh(batch)
@@ -269,11 +261,9 @@ class BatchEngine:
         self.reallocations += 1
         builder = self.sim.builder
         pos = np.asarray(states.position)
-        best, best_cap = None, -1
-        for m in range(pos.shape[0]):
-            nb = builder.allocate(jnp.asarray(pos[m]), extra_capacity=self.extra_capacity)
-            if nb.idx.shape[1] > best_cap:
-                best, best_cap = nb, nb.idx.shape[1]
+        tables = [builder.allocate(jnp.asarray(pos[m]), extra_capacity=self.extra_capacity)
+                  for m in range(pos.shape[0])]
+        best = builder.rebuild(jnp.asarray(pos[0]), _with_capacity(tables[0], *_largest(tables)))
 
         def one(s):
             s = _rebuild_onto(builder, s, best)
@@ -284,13 +274,13 @@ class BatchEngine:
     def adopt(self, states: list):
         """Stack member States taken from earlier batches (host or device arrays); members whose
         neighbour list is smaller than the largest are rebuilt into a list of that size."""
-        caps = [int(np.shape(s.neighbors.idx)[1]) for s in states]
-        big = states[int(np.argmax(caps))]
-        template = jax.tree_util.tree_map(jnp.asarray, big.neighbors)
+        caps = _largest([s.neighbors for s in states])
+        template = _with_capacity(jax.tree_util.tree_map(jnp.asarray, states[0].neighbors), *caps)
         out = []
-        for s, cap in zip(states, caps, strict=True):
+        for s in states:
             s = jax.tree_util.tree_map(jnp.asarray, s)
-            out.append(s if cap == max(caps) else _rebuild_onto(self.sim.builder, s, template))
+            same = _largest([s.neighbors]) == caps
+            out.append(s if same else _rebuild_onto(self.sim.builder, s, template))
         return _stack(out)
 
     def run_chunk(self, states, params, n_steps: int, max_reallocations: int = 8):
@@ -530,17 +520,33 @@ def _conform(engine: BatchEngine, state, template, m: int):
     s = jax.tree_util.tree_map(jnp.asarray, state)
     one = jax.tree_util.tree_map(lambda x: x[m], template)
     if jax.tree_util.tree_structure(s.neighbors) == jax.tree_util.tree_structure(one) and (
-            np.shape(s.neighbors.idx) == np.shape(one.idx)):
+            _largest([s.neighbors]) == _largest([one])):
         return s
     return _rebuild_onto(engine.sim.builder, s, one)
 
 
+def _largest(tables) -> tuple[int, int, int]:
+    """(row, reverse, cell) capacities that hold every table of ``tables``."""
+    return (max(t.row_capacity for t in tables), max(t.reverse_capacity for t in tables),
+            max(t.cell_capacity for t in tables))
+
+
+def _with_capacity(table, k: int, kr: int, cap: int):
+    """A placeholder table with row capacity ``k``, reverse capacity ``kr`` and cell capacity
+    ``cap`` (a template for :meth:`snowjax.table.TableBuilder.rebuild`, which reads only its
+    capacities)."""
+    shape, rshape = (k, table.nbr.shape[-1]), (kr, table.nbr.shape[-1])
+    z = jnp.zeros(shape, table.nb_radius.dtype)
+    return type(table)(jnp.zeros(shape, jnp.int32), z, z, jnp.zeros(shape, bool),
+                       jnp.zeros(rshape, jnp.int32), jnp.zeros(rshape, jnp.int32),
+                       jnp.zeros((), bool), table.n_total, cap)
+
+
 def _rebuild_onto(builder, s, template):
-    """State ``s`` on a neighbour list built like ``template`` (its capacity and static
-    metadata), with the contact history remapped onto the new pair slots."""
-    n = int(np.shape(s.position)[0])
+    """State ``s`` on a contact table with the capacities of ``template``, with the contact
+    history remapped onto the new slots."""
     nbrs = builder.rebuild(s.position, template)
-    hist, _ = remap_history(s.neighbors.idx, s.history, nbrs.idx, n)
+    hist, _ = remap_table_history(s.neighbors, s.history, nbrs)
     return s._replace(neighbors=nbrs, history=hist, displacement=jnp.zeros_like(s.displacement),
                       band=builder.bands(s.position))
 

@@ -79,8 +79,8 @@ def test_history_survives_forced_rebuilds():
     # the bonded pairs are the same set
     def bonded(s):
         n = s.position.shape[0]
-        i, j = np.asarray(s.neighbors.idx)
-        bb = np.asarray(s.history.bond) > 0.5
+        i, j = np.asarray(s.pairs)
+        bb = np.asarray(s.pair_history.bond) > 0.5
         return sorted(zip(i[bb & (i < n)], j[bb & (i < n)], strict=True))
 
     assert bonded(a) == bonded(b)

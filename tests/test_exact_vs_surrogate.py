@@ -41,8 +41,9 @@ def _flow(column, rule):
     sim = simulator(column.system, CFG, rule)
 
     def obs(s):
-        valid = s.neighbors.idx[0] < s.position.shape[0]
-        return jnp.sum(jnp.where(valid, s.history.bond, 0.0)), s.velocity[:, 0], s.position[:, 1]
+        valid = s.pairs[0] < s.position.shape[0]
+        bonds = jnp.sum(jnp.where(valid, s.pair_history.bond, 0.0))
+        return bonds, s.velocity[:, 0], s.position[:, 1]
 
     @jax.jit
     def go(s):

@@ -358,10 +358,11 @@ def bonded_flow():
         m = jnp.where(system.mobile, system.mass, 0.0)
         vmean = jnp.sum(m * s.velocity[:, 0]) / jnp.sum(m)
         n = s.position.shape[0]
-        bonds = jnp.sum(jnp.where(s.neighbors.idx[0] < n, s.history.bond, 0.0))
+        bonds = jnp.sum(jnp.where(s.pairs[0] < n, s.pair_history.bond, 0.0))
         return jnp.stack([vmean, bonds]), s.error
 
-    return jax.jit(observe), float(jnp.sum(st.history.bond))
+    return jax.jit(observe), float(jnp.sum(jnp.where(st.pairs[0] < st.position.shape[0],
+                                                    st.pair_history.bond, 0.0)))
 
 
 def test_gradients_wrt_eta_a_eta_f_mu_g_match_central_differences(bonded_flow):

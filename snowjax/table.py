@@ -1,0 +1,270 @@
+"""The contact table: each pair once, in its owner's row, plus a reverse index for the other end.
+
+Row i (one per disk up to the last flowing one) lists, in K slots, the disks j it *owns* among
+those with centre distance d_ij < r_i + r_j + skin at the last build (index N = empty). A
+rowed disk owns the neighbours on its right (x_j - x_i > 0, minimum image; ties: above), a
+half shell, so in a packing every disk owns 2-4 pairs; a disk without a row (ground beyond the
+last flowing disk) never owns, and ground-ground pairs are never listed. A pair's history lives
+in its one slot, so the two ends cannot disagree. The reverse index lists, for each row, the
+slots owned by its other neighbours: the step gathers the non-owner's share of the force from
+there instead of a scatter-add.
+
+The build bins disks into cells of width >= 2 r_max + skin (periodic in x, clipped in y),
+sorts them by cell and tests the candidates of the 9 neighbouring cells. History follows a
+rebuild by matching each new slot against the old slots of both ends' rows (a pair that turned
+past the vertical changes owner). :mod:`snowjax.neighbors` decides when to rebuild.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .params import Config
+from .state import ContactHistory, ErrorCode
+
+__all__ = ["ContactTable", "TableBuilder", "table_builder", "remap_table_history",
+           "MIN_ROW_CAPACITY"]
+
+MIN_ROW_CAPACITY = 3
+"""Fewest slots per row (owned and reverse) on allocation: a dilute start may cluster later."""
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["nbr", "nb_radius", "nb_mass", "nb_mobile", "rev_slot", "rev_row",
+                 "did_buffer_overflow"],
+    meta_fields=["n_total", "cell_capacity"])
+@dataclasses.dataclass(frozen=True)
+class ContactTable:
+    """The owned slots and the reverse index of one system (leading batch axes allowed).
+
+    Attributes:
+      nbr: [K, R] int32, the neighbour j of slot k of row i (N = empty); slot-major so that
+        the pair law vectorises along the R rows.
+      nb_radius, nb_mass, nb_mobile: [K, R] the neighbour's radius [m], mass [kg], mobility
+        (constants between builds).
+      rev_slot, rev_row: [Kr, R] int32, the owned slot (k, j) of each pair that row i does not
+        own (rev_row = N: empty).
+      did_buffer_overflow: [] bool, a row, reverse row or cell was too small at the build.
+      n_total: N; cell_capacity: disks per cell of the build.
+    """
+
+    nbr: jax.Array
+    nb_radius: jax.Array
+    nb_mass: jax.Array
+    nb_mobile: jax.Array
+    rev_slot: jax.Array
+    rev_row: jax.Array
+    did_buffer_overflow: jax.Array
+    n_total: int
+    cell_capacity: int
+
+    @property
+    def row_capacity(self) -> int:
+        return int(self.nbr.shape[-2])
+
+    @property
+    def reverse_capacity(self) -> int:
+        return int(self.rev_slot.shape[-2])
+
+    @property
+    def idx(self):
+        """[..., 2, K R] pair-list view: each pair once, lower index first (N: empty)."""
+        n = self.n_total
+        row = jnp.broadcast_to(jnp.arange(self.nbr.shape[-1]), self.nbr.shape)
+        ok = self.nbr < n
+        i = jnp.where(ok, jnp.minimum(row, self.nbr), n).reshape(self.nbr.shape[:-2] + (-1,))
+        j = jnp.where(ok, jnp.maximum(row, self.nbr), n).reshape(i.shape)
+        return jnp.stack([i, j], axis=-2)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity: a static jit argument
+class TableBuilder:
+    """Builds contact tables for one system (radii, masses and mobility fixed)."""
+
+    config: Config
+    radius: np.ndarray
+    mass: np.ndarray
+    mobile: np.ndarray
+    n_rows: int
+    n_cx: int
+    n_cy: int
+    cell_x: float
+    cell_y: float
+    y_offset: float
+    band_height: float
+    n_bands: int
+
+    @property
+    def n_total(self) -> int:
+        return int(self.radius.shape[0])
+
+    def bands(self, position):
+        b = jnp.floor((position[:, 1] + self.y_offset) / self.band_height).astype(jnp.int32)
+        return jnp.clip(b, 0, self.n_bands - 1)
+
+    def allocate(self, position, extra_capacity: int = 0) -> ContactTable:
+        """A table for ``position`` (host), sized from its fullest cell and rows plus head room
+        (``Config.row_headroom`` slots, ``Config.capacity_multiplier`` for cells); each
+        ``extra_capacity`` adds one slot to both row kinds and one place to the cells.
+        """
+        position = jnp.asarray(position)
+        cells, owned, reverse = (int(x) for x in _counts(self, position))
+        cfg = self.config
+        cap = int(math.ceil(cells * cfg.capacity_multiplier)) + 1 + extra_capacity
+        k = max(owned + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
+        kr = max(reverse + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
+        return _build(self, position, k, kr, cap)
+
+    def rebuild(self, position, table: ContactTable) -> ContactTable:
+        """A table for ``position`` with the capacities of ``table`` (jit-able)."""
+        return _build(self, position, table.row_capacity, table.reverse_capacity,
+                      table.cell_capacity)
+
+
+def table_builder(config: Config, radius, mass, mobile) -> TableBuilder:
+    """The builder for disks with ``radius`` [N] m, ``mass`` [N] kg and ``mobile`` [N] bool."""
+    radius = np.asarray(radius, np.float64)
+    mass = np.asarray(mass, np.float64)
+    mobile = np.asarray(mobile, bool)
+    n_rows = int(np.nonzero(mobile)[0].max()) + 1 if mobile.any() else 0
+    reach = 2.0 * float(radius.max()) + config.skin
+    n_cx = max(1, int(config.length / reach))
+    y_offset = float(config.ground_radius) + reach
+    y_box = y_offset + 2.0 * config.height + 1.0
+    n_cy = max(1, int(math.ceil(y_box / reach)))
+    n_bands = int(y_box / reach) + 2
+    return TableBuilder(config, radius, mass, mobile, n_rows, n_cx, n_cy, config.length / n_cx,
+                        reach, y_offset, reach, n_bands)
+
+
+def _candidates(b: TableBuilder, position, cap: int):
+    """[R, M] candidate neighbours of each rowed disk (N = none), cell overflow, fullest cell."""
+    n = b.n_total
+    cx = jnp.floor(position[:, 0] / b.cell_x).astype(jnp.int32) % b.n_cx
+    cy = jnp.clip(jnp.floor((position[:, 1] + b.y_offset) / b.cell_y).astype(jnp.int32),
+                  0, b.n_cy - 1)
+    cid = cy * b.n_cx + cx
+    n_cells = b.n_cx * b.n_cy
+    order = jnp.argsort(cid)
+    start = jnp.searchsorted(cid[order], jnp.arange(n_cells + 1, dtype=cid.dtype))
+    count = start[1:] - start[:-1]
+    slot = start[:-1, None] + jnp.arange(cap)[None, :]
+    cell_table = jnp.where(jnp.arange(cap)[None, :] < count[:, None],
+                           order[jnp.clip(slot, 0, n - 1)], n)
+    cell_table = jnp.concatenate([cell_table, jnp.full((1, cap), n, cell_table.dtype)])
+    r = b.n_rows
+    rx, ry = cx[:r], cy[:r]
+    cells = []
+    for dy in (-1, 0, 1):
+        for dx in sorted({d % b.n_cx for d in (-1, 0, 1)}):
+            y = ry + dy
+            cells.append(jnp.where((y >= 0) & (y < b.n_cy), y * b.n_cx + (rx + dx) % b.n_cx,
+                                   n_cells))
+    cand = cell_table[jnp.stack(cells, axis=1)].reshape(r, -1)
+    return cand, jnp.max(count) > cap, jnp.max(count)
+
+
+def _classify(b: TableBuilder, position, cand):
+    """([R, M] owned, [R, M] reverse): neighbours (per-pair cutoff, no ground pairs) that row i
+    owns, and those owned by the other end."""
+    n, r = b.n_total, b.n_rows
+    cfg = b.config
+    radius = jnp.asarray(b.radius, position.dtype)
+    mobile = jnp.asarray(b.mobile)
+    cj = jnp.clip(cand, 0, n - 1)
+    d = position[cj] - position[:r, None, :]
+    dx = d[..., 0] - cfg.length * jnp.round(d[..., 0] / cfg.length)
+    d2 = dx * dx + d[..., 1] ** 2
+    reach = radius[:r, None] + radius[cj] + cfg.skin
+    row = jnp.arange(r)[:, None]
+    ok = ((cand < n) & (cand != row) & (d2 < reach * reach) & (mobile[:r, None] | mobile[cj]))
+    owns = (cand >= r) | (dx > 0) | ((dx == 0) & (d[..., 1] > 0))  # d_ji = -d_ij exactly
+    return ok & owns, ok & ~owns
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _counts(b: TableBuilder, position):
+    cand, _, cells = _candidates(b, position, 64)  # generous: exact counts on the host
+    owned, reverse = _classify(b, position, cand)
+    if not b.n_rows:
+        return cells, 0, 0
+    return cells, jnp.max(jnp.sum(owned, axis=1)), jnp.max(jnp.sum(reverse, axis=1))
+
+
+def _smallest(cand, keep, k: int, n: int):
+    """[k, R] the k smallest kept candidates of each row, ascending (N = none), and overflow.
+
+    k rounds of a row minimum: XLA's CPU sort, which top_k and argsort lower to, costs 3.7 ms
+    for this job against 0.2 ms for the minima.
+    """
+    key = jnp.where(keep, cand, n)
+    prev = jnp.full((key.shape[0],), -1, key.dtype)
+    out = []
+    for _ in range(k):
+        prev = jnp.min(jnp.where(key > prev[:, None], key, n), axis=1)
+        out.append(prev)
+    return jnp.stack(out).astype(jnp.int32), jnp.max(jnp.sum(keep, axis=1)) > k
+
+
+def _build(b: TableBuilder, position, k: int, kr: int, cap: int) -> ContactTable:
+    n, r = b.n_total, b.n_rows
+    position = jax.lax.stop_gradient(position)
+    cand, cell_over, _ = _candidates(b, position, cap)
+    owned, reverse = _classify(b, position, cand)
+    nbr, own_over = _smallest(cand, owned, k, n)  # [K, R]
+    rev_row, rev_over = _smallest(cand, reverse, kr, n)  # [Kr, R]: the owners
+    # the slot of row i in its owner's row
+    owner_rows = nbr[:, jnp.clip(rev_row, 0, r - 1)]  # [K, Kr, R]
+    hit = owner_rows == jnp.arange(r)[None, None, :]
+    rev_slot = jnp.argmax(hit, axis=0).astype(jnp.int32)
+    # a reverse entry whose owner has no room for it (owner row overflow) is dropped: flagged
+    rev_lost = jnp.any((rev_row < n) & ~jnp.any(hit, axis=0))
+    j = jnp.minimum(nbr, n - 1)
+    dtype = position.dtype
+    return ContactTable(
+        nbr, jnp.asarray(b.radius, dtype)[j], jnp.asarray(b.mass, dtype)[j],
+        jnp.asarray(b.mobile)[j] & (nbr < n), rev_slot, rev_row,
+        cell_over | own_over | rev_over | rev_lost, n, cap)
+
+
+def remap_table_history(old: ContactTable, history: ContactHistory, new: ContactTable,
+                        touching_old=None):
+    """Carry per-slot history [K, R] from ``old`` to ``new`` (same disks).
+
+    A new slot (k, i) holding j takes the old slot of the same pair from row i, or from row j
+    when the pair changed owner. Returns (history on ``new``, error bits): BOND_LOST when a
+    bonded old pair is not in ``new``, CONTACT_LOST likewise for a touching old pair when
+    ``touching_old`` is given.
+    """
+    n = old.n_total
+    r = old.nbr.shape[-1]
+    rows = jnp.arange(r)[None, None, :]
+
+    def find(src, dst):
+        """For each slot of ``dst``: where its pair sits in ``src`` (same row, or the row of
+        its neighbour), as (found, slot, row)."""
+        same = (dst.nbr[:, None, :] == src.nbr[None, :, :])  # [Kd, Ks, R]
+        j = jnp.clip(dst.nbr, 0, r - 1)
+        other = (src.nbr[:, j] == rows).transpose(1, 0, 2) & (dst.nbr < r)[:, None, :]
+        ok = (dst.nbr < n)[:, None, :]
+        same, other = same & ok, other & ok
+        in_same = jnp.any(same, axis=1)
+        slot = jnp.where(in_same, jnp.argmax(same, axis=1), jnp.argmax(other, axis=1))
+        row = jnp.where(in_same, rows[0], j)
+        return in_same | jnp.any(other, axis=1), slot, row
+
+    found, slot, row = find(old, new)
+    new_history = ContactHistory(*(jnp.where(found, h[slot, row], 0.0) for h in history))
+    kept, _, _ = find(new, old)
+    kept = kept | (old.nbr >= n)
+    err = jnp.where(jnp.any(~kept & (history.bond > 0)), ErrorCode.BOND_LOST, 0)
+    if touching_old is not None:
+        err = err | jnp.where(jnp.any(~kept & touching_old), ErrorCode.CONTACT_LOST, 0)
+    return new_history, err.astype(jnp.int32)

@@ -1,0 +1,163 @@
+"""The contact table against the pre-table step, and its bookkeeping (one copy per pair)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from snowjax.params import Config, Params
+from snowjax.rules import ExactRule
+from snowjax.state import ContactHistory
+from snowjax.step import simulator
+from snowjax.system import make_system
+
+from .reference_step import all_pairs, reference_run
+
+F64 = jnp.float64
+N_STEPS = 1500
+
+
+def _column(seed=0):
+    """56 disks falling onto a rough ground row under slope gravity, at 1 m/s downslope."""
+    cfg = Config(length=0.96, height=0.6, dtype="float64", dt=5e-5, dp_mode=2)
+    rng = np.random.default_rng(seed)
+    nx, ny = 8, 7
+    xs, ys = np.meshgrid((np.arange(nx) + 0.5) * cfg.length / nx, 0.09 + 0.085 * np.arange(ny))
+    pos = np.stack([xs.ravel(), ys.ravel()], -1) + rng.uniform(-0.004, 0.004, (nx * ny, 2))
+    ground = np.stack([(np.arange(cfg.n_ground) + 0.5) * 2 * cfg.ground_radius,
+                       np.zeros(cfg.n_ground)], -1)
+    position = np.concatenate([pos, ground])
+    radius = np.concatenate([rng.uniform(0.034, 0.046, nx * ny), np.full(cfg.n_ground, 0.04)])
+    mobile = np.arange(radius.size) < nx * ny
+    system = make_system(radius, mobile, cfg)
+    vel = np.zeros_like(position)
+    vel[mobile] = rng.normal(0.0, 0.5, (nx * ny, 2))
+    vel[mobile, 0] += 1.0
+    vel[mobile, 1] -= 1.0
+    # bonds form above 40 N and break at 3 kPa: both happen many times within the run
+    params = Params(bond_force=40.0, bond_strength=3e3).astype(F64)
+    return cfg, system, jnp.asarray(position), jnp.asarray(vel), params
+
+
+def _pair_history(state, pairs, n):
+    """The table's history on a full pair list (rows of ``pairs`` not in the table: 0)."""
+    key = lambda i, j: np.asarray(i) * (n + 1) + np.asarray(j)  # noqa: E731
+    ti, tj = np.asarray(state.pairs)
+    ok = ti < n
+    where = {k: c for c, k in enumerate(key(ti[ok], tj[ok]))}
+    flat = [np.asarray(h)[ok] for h in state.pair_history]
+    out = [np.zeros(pairs.shape[1]) for _ in flat]
+    for c, k in enumerate(key(*np.asarray(pairs))):
+        if k in where:
+            for o, f in zip(out, flat, strict=True):
+                o[c] = f[where[k]]
+    return ContactHistory(*out)
+
+
+@pytest.fixture(scope="module")
+def both_runs():
+    cfg, system, pos, vel, params = _column()
+    rule = ExactRule()
+    sim = simulator(system, cfg, rule)
+    st0 = sim.init_fn(pos, vel)
+    n = pos.shape[0]
+    pairs = all_pairs(n)
+    def body(s, _):
+        return sim.step_fn(s, params), s.pair_history.bond
+
+    run_table = jax.jit(lambda s: jax.lax.scan(body, s, None, length=N_STEPS))
+    table, bonds = run_table(st0)
+    ref = jax.jit(lambda p, v: reference_run(system, cfg, rule, params, p, v, jnp.zeros(n, F64),
+                                             ContactHistory.zeros((pairs.shape[1],), F64),
+                                             pairs, N_STEPS))
+    out = ref(pos, vel)
+    # the same reference from a start displaced by 1e-12 m: how far round-off carries here
+    shifted = ref(pos + 1e-12 * jnp.asarray(np.random.default_rng(1).normal(size=pos.shape)), vel)
+    return dict(cfg=cfg, system=system, table=table, bonds=np.asarray(bonds), ref=out,
+                shifted=shifted, pairs=pairs, n=n, sim=sim)
+
+
+def test_table_step_equals_the_scatter_step_in_fp64(both_runs):
+    r = both_runs
+    t, (p_ref, v_ref, om_ref, h_ref) = r["table"], r["ref"]
+    assert int(t.error) == 0
+    assert int(t.rebuilds) >= 3  # the table was rebuilt during the run
+    # bonds formed and broke: the bond count rose and fell, many times
+    counts = r["bonds"].sum(axis=-1)
+    assert counts.max() >= 10 and counts[-1] < counts.max()
+    assert int(np.sum(np.diff(counts) < 0)) >= 20
+    spread = float(jnp.max(jnp.abs(r["shifted"][0] - p_ref)))
+    diff = float(jnp.max(jnp.abs(t.position - p_ref)))
+    # Only the order in which forces are summed differs (round-off, ~1e-16 relative per step);
+    # a 1e-12 m displacement of the start is the yardstick of what chaos makes of that.
+    print(f"table vs scatter step after {N_STEPS} steps: max |dx| = {diff:.3g} m; "
+          f"1e-12 m start shift: {spread:.3g} m")
+    assert diff < max(spread, 1e-11), (diff, spread)
+    np.testing.assert_allclose(np.asarray(t.velocity), np.asarray(v_ref), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(t.angular_velocity), np.asarray(om_ref), atol=1e-5)
+    h_tab = _pair_history(t, r["pairs"], r["n"])
+    np.testing.assert_array_equal(h_tab.bond, np.asarray(h_ref.bond))
+    for name in ("shear", "bond_normal", "bond_shear", "bond_moment"):
+        np.testing.assert_allclose(getattr(h_tab, name), np.asarray(getattr(h_ref, name)),
+                                   atol=1e-6, err_msg=name)
+
+
+def test_every_pair_once_and_its_reverse_entry_points_back(both_runs):
+    t = both_runs["table"]
+    n = both_runs["n"]
+    nbr = np.asarray(t.neighbors.nbr)
+    k, r = nbr.shape
+    i, j = np.asarray(t.pairs)
+    keys = i[i < n] * (n + 1) + j[i < n]
+    assert keys.size == np.unique(keys).size  # no pair twice
+    rev_slot, rev_row = np.asarray(t.neighbors.rev_slot), np.asarray(t.neighbors.rev_row)
+    rows = np.broadcast_to(np.arange(r), rev_row.shape)
+    live = rev_row < n
+    # reverse entry of row i -> slot (k, j) of its owner j, whose neighbour is i
+    assert np.all(nbr[rev_slot[live], rev_row[live]] == rows[live])
+    # every owned slot between two rowed disks has exactly one reverse entry
+    owned = (nbr < r)
+    assert int(owned.sum()) == int(live.sum())
+
+
+def test_forces_on_both_ends_cancel_exactly(both_runs):
+    """Per-disk forces from the table sum to zero over a free gas (no ground, no gravity):
+    each pair's two shares are the same number with opposite signs."""
+    from snowjax.space import strip
+    from snowjax.step import _table_forces
+
+    cfg = Config(length=0.96, height=0.6, dtype="float64", dt=5e-5)
+    rng = np.random.default_rng(3)
+    pos = np.stack([rng.uniform(0, 0.96, 40), rng.uniform(0.1, 0.6, 40)], -1)
+    system = make_system(rng.uniform(0.04, 0.06, 40), np.ones(40, bool), cfg)
+    sim = simulator(system, cfg, ExactRule())
+    st = sim.init_fn(pos, rng.normal(size=(40, 2)), rng.normal(size=40))
+    st = st._replace(history=st.history._replace(
+        shear=jnp.asarray(rng.normal(size=st.history.shear.shape))))
+    f, tq, res = _table_forces(st, st.neighbors.nbr, sim.builder.n_rows, system,
+                               Params(gravity=0.0).astype(F64), cfg, ExactRule(),
+                               strip(cfg.length).wrap, st.step)
+    assert int(jnp.sum(res.touching)) >= 10
+    total = np.asarray(jnp.sum(f, axis=0))
+    scale = float(jnp.sum(jnp.abs(f)))
+    assert np.all(np.abs(total) <= 1e-14 * scale), (total, scale)
+
+
+def test_a_bonded_pair_that_leaves_the_table_is_flagged_not_dropped():
+    from snowjax.setup import bond_all_contacts
+    from snowjax.state import ErrorCode
+
+    cfg = Config(length=1.6, height=0.6, dtype="float64", dt=5e-5)
+    system = make_system([0.04, 0.04, 0.04], [True, True, True], cfg)
+    sim = simulator(system, cfg, ExactRule())
+    pos = np.array([[0.5, 0.3], [0.579, 0.3], [1.2, 0.3]])  # 0 and 1 touch, 2 is far away
+    st = bond_all_contacts(sim.init_fn(pos, np.zeros((3, 2))), system, cfg.length)
+    assert float(jnp.sum(st.pair_history.bond)) == 1.0
+    kept = sim.rebuild_fn(st)  # nothing moved: the bond is carried over
+    assert int(kept.error) == 0 and float(jnp.sum(kept.pair_history.bond)) == 1.0
+    apart = st._replace(position=st.position.at[1, 0].set(1.0))  # 0.5 m apart
+    broken = sim.rebuild_fn(apart)
+    assert int(broken.error) & ErrorCode.BOND_LOST
+    # an unbonded pair that leaves is no error
+    plain = sim.init_fn(pos, np.zeros((3, 2)))
+    assert int(sim.rebuild_fn(plain._replace(position=apart.position)).error) == 0
