@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int):
+def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int,
+          skin: float | None = None):
     from snowjax.params import Config
     from snowjax.rollout import Runner
     from snowjax.rules import make_rule
@@ -41,7 +42,7 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
     from snowjax.step import simulator
 
     sc = get_scenario(scenario)
-    cfg = Config(dtype=dtype)
+    cfg = Config(dtype=dtype) if skin is None else Config(dtype=dtype, skin=skin)
     start = sc.start._replace(bonded=True) if scenario == 7 else sc.start
     spec = RunSpec(eta_a=sc.eta_a, eta_f=sc.eta_f, ground_friction=sc.ground_friction,
                    start=start, config=cfg)
@@ -115,13 +116,14 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenarios", default="1,7")
     ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
+    ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: 0.024)")
     ap.add_argument("--lammps-steps", type=int, default=20000)
     a = ap.parse_args(argv)
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     results = []
     for s in (int(x) for x in a.scenarios.split(",")):
-        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed)
+        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed, a.skin)
         print(f"scenario {s}: {r['us_per_step']} us/step (median of {a.repeats} x {a.steps} "
               f"steps), {r['rebuilds_per_1000_steps']} rebuilds/1000 steps, "
               f"{r['bonds']:.0f} bonds", file=sys.stderr)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .barrier import stored
 from .forces import PairEnd, pair_law
 from .neighbors import displacement_criterion
 from .params import Config
@@ -189,7 +190,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
     bx, by = wrap(lo[0] - hi[0]), lo[1] - hi[1]
 
     def stage(fn, *args):  # each stage of the law computed once, into buffers
-        return _in_buffers(fn, token, *args)
+        return stored(fn(*args), token >= 0)
 
     res = pair_law(bx, by, PairEnd(*lo[2:]), PairEnd(*hi[2:]), nbr < n, state.history, params,
                    config, rule, stage)
@@ -201,7 +202,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
                 jnp.where(first, -res.fy, res.fy),
                 jnp.where(first, res.torque_j, res.torque_i))
 
-    own = _in_buffers(shares, token, res)
+    own = stored(shares(res), token >= 0)
     # the non-owner's share, gathered from the owner's slot (flat index k * R + j)
     flat = table.rev_slot * n_rows + jnp.minimum(table.rev_row, n_rows - 1)
     has = table.rev_row < n
@@ -219,28 +220,3 @@ def _row_reduce(v, op=jnp.add, axis=0):
     for p in parts[1:]:
         out = op(out, p)
     return out
-
-
-def _in_buffers(fn, step, *args):
-    """``fn(*args)``, stored in buffers before any use.
-
-    XLA's CPU backend recomputes cheap elementwise chains inside every fusion that consumes
-    them; the pair law feeds a dozen such consumers. The operands of a conditional are
-    buffers, so passing the results through one whose predicate the compiler cannot evaluate
-    (``step >= 0``, always true) stops the recomputation (measured: docs/PERFORMANCE.md).
-    Under ``vmap`` with a batched step the conditional becomes a select: same values.
-    Differentiable: the tangent passes through unchanged.
-    """
-    return _barrier(fn(*args), step)
-
-
-@jax.custom_jvp
-def _barrier(x, step):
-    return jax.lax.cond(step >= 0, lambda v: v,
-                        lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), x)
-
-
-@_barrier.defjvp
-def _barrier_jvp(primals, tangents):
-    x, step = primals
-    return _barrier(x, step), tangents[0]

@@ -228,7 +228,18 @@ class BatchEngine:
         sim, system = self.sim, self.system
         step = jax.vmap(sim.step_fn, in_axes=(0, 0, None))  # an unbatched barrier token
         need_fn = jax.vmap(lambda s: needs_rebuild(s, sim))
-        rebuild = jax.vmap(sim.rebuild_fn)
+
+        def rebuild(states, need):
+            """Rebuild the members with ``need`` one at a time (a vmapped rebuild would rebuild
+            every member whenever one needs it: B times the work)."""
+            def body(c):
+                s, left = c
+                m = jnp.argmax(left)
+                one = sim.rebuild_fn(jax.tree_util.tree_map(lambda x: x[m], s))
+                s = jax.tree_util.tree_map(lambda b, x: b.at[m].set(x), s, one)
+                return s, left.at[m].set(False)
+
+            return jax.lax.while_loop(lambda c: jnp.any(c[1]), body, (states, need))[0]
 
         def observe(s):
             return jnp.stack([jnp.asarray(x, s.position.dtype) for x in rollout_observe(s, system)])
@@ -236,8 +247,7 @@ class BatchEngine:
         def chunk(states, params):
             def body(s, k):
                 need = need_fn(s) & (s.error == 0)
-                s = jax.lax.cond(jnp.any(need), lambda s: _select(need, rebuild(s), s),
-                                 lambda s: s, s)
+                s = rebuild(s, need)
                 new = step(s, params, k)
                 ok = new.error == 0
                 s = _select(ok, new, s)._replace(error=new.error)

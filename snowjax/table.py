@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .barrier import stored
 from .params import Config
 from .state import ContactHistory, ErrorCode
 
@@ -145,7 +146,8 @@ def table_builder(config: Config, radius, mass, mobile) -> TableBuilder:
 
 
 def _candidates(b: TableBuilder, position, cap: int):
-    """[R, M] candidate neighbours of each rowed disk (N = none), cell overflow, fullest cell."""
+    """[M, R] candidate neighbours of each rowed disk (N = none; slot-major, as the table),
+    cell overflow and the fullest cell."""
     n = b.n_total
     cx = jnp.floor(position[:, 0] / b.cell_x).astype(jnp.int32) % b.n_cx
     cy = jnp.clip(jnp.floor((position[:, 1] + b.y_offset) / b.cell_y).astype(jnp.int32),
@@ -155,62 +157,69 @@ def _candidates(b: TableBuilder, position, cap: int):
     order = jnp.argsort(cid)
     start = jnp.searchsorted(cid[order], jnp.arange(n_cells + 1, dtype=cid.dtype))
     count = start[1:] - start[:-1]
-    slot = start[:-1, None] + jnp.arange(cap)[None, :]
-    cell_table = jnp.where(jnp.arange(cap)[None, :] < count[:, None],
-                           order[jnp.clip(slot, 0, n - 1)], n)
-    cell_table = jnp.concatenate([cell_table, jnp.full((1, cap), n, cell_table.dtype)])
     r = b.n_rows
     rx, ry = cx[:r], cy[:r]
-    cells = []
+    cand = []
     for dy in (-1, 0, 1):
+        y = ry + dy
+        inside = (y >= 0) & (y < b.n_cy)
         for dx in sorted({d % b.n_cx for d in (-1, 0, 1)}):
-            y = ry + dy
-            cells.append(jnp.where((y >= 0) & (y < b.n_cy), y * b.n_cx + (rx + dx) % b.n_cx,
-                                   n_cells))
-    cand = cell_table[jnp.stack(cells, axis=1)].reshape(r, -1)
-    return cand, jnp.max(count) > cap, jnp.max(count)
+            c = jnp.clip(y, 0, b.n_cy - 1) * b.n_cx + (rx + dx) % b.n_cx
+            first, size = start[c], jnp.where(inside, count[c], 0)
+            for s in range(cap):
+                cand.append(jnp.where(s < size, order[jnp.minimum(first + s, n - 1)], n))
+    return jnp.stack(cand), jnp.max(count) > cap, jnp.max(count)
 
 
 def _classify(b: TableBuilder, position, cand):
-    """([R, M] owned, [R, M] reverse): neighbours (per-pair cutoff, no ground pairs) that row i
+    """([M, R] owned, [M, R] reverse): neighbours (per-pair cutoff, no ground pairs) that row i
     owns, and those owned by the other end."""
     n, r = b.n_total, b.n_rows
     cfg = b.config
     radius = jnp.asarray(b.radius, position.dtype)
     mobile = jnp.asarray(b.mobile)
-    cj = jnp.clip(cand, 0, n - 1)
-    d = position[cj] - position[:r, None, :]
-    dx = d[..., 0] - cfg.length * jnp.round(d[..., 0] / cfg.length)
-    d2 = dx * dx + d[..., 1] ** 2
-    reach = radius[:r, None] + radius[cj] + cfg.skin
-    row = jnp.arange(r)[:, None]
-    ok = ((cand < n) & (cand != row) & (d2 < reach * reach) & (mobile[:r, None] | mobile[cj]))
-    owns = (cand >= r) | (dx > 0) | ((dx == 0) & (d[..., 1] > 0))  # d_ji = -d_ij exactly
+    cj = jnp.minimum(cand, n - 1)
+    x, y = position[:, 0], position[:, 1]
+    dx = x[cj] - x[None, :r]
+    dx = dx - cfg.length * jnp.round(dx / cfg.length)
+    dy = y[cj] - y[None, :r]
+    reach = radius[None, :r] + radius[cj] + cfg.skin
+    row = jnp.arange(r)[None, :]
+    ok = ((cand < n) & (cand != row) & (dx * dx + dy * dy < reach * reach)
+          & (mobile[None, :r] | mobile[cj]))
+    owns = (cand >= r) | (dx > 0) | ((dx == 0) & (dy > 0))  # d_ji = -d_ij exactly
     return ok & owns, ok & ~owns
+
+
+def _column_sum(v):
+    out = v[0].astype(jnp.int32)
+    for k in range(1, v.shape[0]):
+        out = out + v[k]
+    return out
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _counts(b: TableBuilder, position):
-    cand, _, cells = _candidates(b, position, 64)  # generous: exact counts on the host
+    cand, _, cells = _candidates(b, position, 16)  # generous: exact counts on the host
     owned, reverse = _classify(b, position, cand)
     if not b.n_rows:
         return cells, 0, 0
-    return cells, jnp.max(jnp.sum(owned, axis=1)), jnp.max(jnp.sum(reverse, axis=1))
+    return cells, jnp.max(jnp.sum(owned, axis=0)), jnp.max(jnp.sum(reverse, axis=0))
 
 
 def _smallest(cand, keep, k: int, n: int):
     """[k, R] the k smallest kept candidates of each row, ascending (N = none), and overflow.
 
-    k rounds of a row minimum: XLA's CPU sort, which top_k and argsort lower to, costs 3.7 ms
-    for this job against 0.2 ms for the minima.
+    k rounds of a column minimum over the M candidates (XLA's CPU sort, which top_k and argsort
+    lower to, cost 3.7 ms for this job).
     """
-    key = jnp.where(keep, cand, n)
-    prev = jnp.full((key.shape[0],), -1, key.dtype)
+    key = stored(jnp.where(keep, cand, n), cand[0, 0] >= 0)  # computed once, not per round
+    prev = jnp.full(key.shape[1:], -1, key.dtype)
     out = []
     for _ in range(k):
-        prev = jnp.min(jnp.where(key > prev[:, None], key, n), axis=1)
+        prev = jnp.min(jnp.where(key > prev[None], key, n), axis=0)
         out.append(prev)
-    return jnp.stack(out).astype(jnp.int32), jnp.max(jnp.sum(keep, axis=1)) > k
+    return jnp.stack(out).astype(jnp.int32), jnp.max(_column_sum(keep)) > k
 
 
 def _build(b: TableBuilder, position, k: int, kr: int, cap: int) -> ContactTable:
