@@ -194,6 +194,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
 
     res = pair_law(bx, by, PairEnd(*lo[2:]), PairEnd(*hi[2:]), nbr < n, state.history, params,
                    config, rule, stage)
+
     def shares(res):
         return (jnp.where(first, res.fx, -res.fx),  # on the owner
                 jnp.where(first, res.fy, -res.fy),
@@ -212,11 +213,10 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
     return jnp.stack([force_x, force_y], axis=1), torque, res
 
 
-def _row_reduce(v, op=jnp.add, axis=0):
-    """Reduce over the slot axis as elementwise ops on the rows (XLA's CPU backend fuses a
-    reduce over a leading axis with its producers without vectorising it)."""
-    parts = [jax.lax.index_in_dim(v, k, axis, keepdims=False) for k in range(v.shape[axis])]
-    out = parts[0]
-    for p in parts[1:]:
-        out = op(out, p)
+def _row_reduce(v, op=jnp.add):
+    """Reduce [K, R] over the slot axis as K - 1 elementwise ops on [R] (XLA's CPU backend
+    fuses a reduce over a leading axis with its producers without vectorising it)."""
+    out = v[0]
+    for k in range(1, v.shape[0]):
+        out = op(out, v[k])
     return out
