@@ -50,12 +50,22 @@ def test_angular_momentum_conserved_without_wrap():
         return float(jnp.sum(m * (r[:, 0] * v[:, 1] - r[:, 1] * v[:, 0]))
                      + jnp.sum(system.inertia * s.angular_velocity))
 
-    # leapfrog: use positions at t and the mean of the half-step velocities around t
+    def body(s, _):
+        s = sim.step_fn(s, p)
+        live = s.pairs[0] < s.position.shape[0]
+        h = s.pair_history
+        return s, (jnp.sum(jnp.where(live, h.bond, 0.0)), jnp.sum(live & (h.shear != 0)))
+
     st = run_steps(sim, st, p, 2000)
     l0 = L(st)
-    st2 = run_steps(sim, st, p, 2000)
+    st2, (bonds, contacts) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=2000))(st)
     assert int(st2.error) == 0
-    assert abs(L(st2) - l0) < 2e-3 * (abs(l0) + 1.0)
+    # contacts and bonds acted during the measured window
+    assert int(jnp.max(contacts)) >= 1 and float(jnp.max(bonds)) >= 1
+    # the lever arms add up to d, so L is conserved to round-off: measured 5e-15 of the scale
+    m, r, v = system.mass, st.position, st.velocity
+    scale = float(jnp.sum(jnp.abs(m * (r[:, 0] * v[:, 1] - r[:, 1] * v[:, 0]))))
+    assert abs(L(st2) - l0) < 1e-10 * scale
 
 
 def test_history_survives_forced_rebuilds():
@@ -84,6 +94,17 @@ def test_history_survives_forced_rebuilds():
         return sorted(zip(i[bb & (i < n)], j[bb & (i < n)], strict=True))
 
     assert bonded(a) == bonded(b)
+
+    def by_pair(s):  # pair -> its history, whatever slot holds it
+        n = s.position.shape[0]
+        i, j = np.asarray(s.pairs)
+        h = np.stack([np.asarray(x) for x in s.pair_history], axis=1)
+        return {(a_, b_): h[c] for c, (a_, b_) in enumerate(zip(i, j, strict=True)) if a_ < n}
+
+    ha, hb = by_pair(a), by_pair(b)
+    for pair in set(ha) | set(hb):
+        za, zb = ha.get(pair, np.zeros(5)), hb.get(pair, np.zeros(5))
+        np.testing.assert_allclose(zb, za, atol=1e-6, err_msg=str(pair))
 
 
 def test_forces_identical_across_the_periodic_boundary():
@@ -127,6 +148,7 @@ def test_fast_uniform_flow_does_not_rebuild_every_step():
     nb0 = st.neighbors.idx
     st = run_steps(sim, st, p, 200)  # 0.12 m of travel, > skin
     assert int(st.error) == 0
+    assert int(st.rebuilds) == 0
     np.testing.assert_array_equal(np.asarray(st.neighbors.idx), np.asarray(nb0))
 
 
