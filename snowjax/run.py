@@ -201,6 +201,28 @@ class ProfileSet(NamedTuple):
     flow_height: float
 
 
+def _same_pair_count(frames):
+    """Frames padded to one pair count with empty slots (index N, inactive): a reallocation
+    of the contact table during the recording makes later frames longer."""
+    c = max(int(np.shape(f.pair_i)[-1]) for f in frames)
+    out = []
+    for f in frames:
+        pad = c - int(np.shape(f.pair_i)[-1])
+        if pad == 0:
+            out.append(f)
+            continue
+        n = int(np.shape(f.positions)[0])
+
+        def grow(x, fill, pad=pad):
+            x = jnp.asarray(x)
+            return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
+
+        out.append(f._replace(pair_i=grow(f.pair_i, n), pair_j=grow(f.pair_j, n),
+                              force=grow(f.force, 0), branch=grow(f.branch, 0),
+                              active=grow(f.active, False), bonded=grow(f.bonded, 0)))
+    return out
+
+
 def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     """The paper's averaging: Lucy kernel h = 1.2 r_bar on a 2 r_bar grid, mean over x and t.
 
@@ -209,7 +231,7 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     """
     import jax
 
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *_same_pair_count(frames))
     top = float(jnp.max(stacked.positions[..., 1])) + cfg.r_max
     y_grid, dx, h = cg.default_grid(top, cfg.r_mean)
     pr = cg.profiles(stacked, cfg.length, y_grid, dx, h)

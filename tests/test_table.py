@@ -161,3 +161,23 @@ def test_a_bonded_pair_that_leaves_the_table_is_flagged_not_dropped():
     # an unbonded pair that leaves is no error
     plain = sim.init_fn(pos, np.zeros((3, 2)))
     assert int(sim.rebuild_fn(plain._replace(position=apart.position)).error) == 0
+
+
+def test_frames_of_two_table_sizes_coarse_grain_as_one():
+    """A reallocation during the recording makes later frames longer: the profiles do not
+    depend on how many empty slots a frame carries."""
+    from snowjax.run import coarse_grain_frames, snapshot
+
+    cfg, system, pos, vel, params = _column()
+    rule = ExactRule()
+    sim = simulator(system, cfg, rule)
+    small, big = sim.init_fn(pos, vel), sim.init_fn(pos, vel, extra_capacity=2)
+    snap = jax.jit(lambda s: snapshot(s, system, params, cfg, rule))
+    f_small, f_big = snap(small), snap(big)
+    assert f_small.pair_i.shape[0] < f_big.pair_i.shape[0]
+    mixed = coarse_grain_frames([f_small, f_big], cfg)
+    same = coarse_grain_frames([f_big, f_big], cfg)
+    for name in ("velocity", "pressure", "volume_fraction", "stress_xy"):
+        np.testing.assert_allclose(getattr(mixed, name), getattr(same, name), rtol=1e-10,
+                                   atol=1e-12, err_msg=name)
+    assert np.nanmax(same.pressure) > 0
