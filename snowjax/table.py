@@ -191,13 +191,6 @@ def _classify(b: TableBuilder, position, cand):
     return ok & owns, ok & ~owns
 
 
-def _column_sum(v):
-    out = v[0].astype(jnp.int32)
-    for k in range(1, v.shape[0]):
-        out = out + v[k]
-    return out
-
-
 @functools.partial(jax.jit, static_argnums=0)
 def _counts(b: TableBuilder, position):
     cand, _, cells = _candidates(b, position, 16)  # generous: exact counts on the host
@@ -219,7 +212,7 @@ def _smallest(cand, keep, k: int, n: int):
     for _ in range(k):
         prev = jnp.min(jnp.where(key > prev[None], key, n), axis=0)
         out.append(prev)
-    return jnp.stack(out).astype(jnp.int32), jnp.max(_column_sum(keep)) > k
+    return jnp.stack(out).astype(jnp.int32), jnp.max(jnp.sum(keep, axis=0)) > k
 
 
 def _build(b: TableBuilder, position, k: int, kr: int, cap: int) -> ContactTable:

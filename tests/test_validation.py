@@ -24,6 +24,8 @@ from snowjax.system import make_system
         (dict(dtype="float16"), "dtype"),
         (dict(ground_damping_mass="heavy"), "ground_damping_mass"),
         (dict(n_particles=0), "n_particles"),
+        (dict(row_headroom=-1), "row_headroom"),
+        (dict(row_headroom=1.5), "row_headroom"),
     ],
 )
 def test_bad_config(kw, needle):
