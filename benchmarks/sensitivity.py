@@ -62,6 +62,7 @@ def main(argv=None):
     ap.add_argument("--t", type=float, default=20.0, help="seconds of flow before recording")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     a = ap.parse_args(argv)
+    from snowjax import analysis as A
     from snowjax import reproduce as R
     from snowjax.io import result_to_dataset
     from snowjax.run import run
@@ -89,10 +90,10 @@ def main(argv=None):
             print(json.dumps({"benchmark": "sensitivity", "scenario": a.scenario,
                               "variant": name, "error": str(e)}), flush=True)
             continue
-        m = R.profile_metrics(ds["height"].values, ds["velocity"].values,
+        m = A.profile_metrics(ds["height"].values, ds["velocity"].values,
                               ds.attrs["flow_height_m"], ds["bond_fraction"].values,
                               ds["density"].values)
-        vm = R.recording_mean_velocity(ds)
+        vm = A.recording_mean_velocity(ds)
         wall = time.perf_counter() - t0
         print(f"{name:12s} {vm:6.2f} {m.slip_velocity:6.2f} {m.surface_velocity:6.2f} "
               f"{m.shape:>10s} {m.bond_fraction:6.2f} {wall:6.0f}", flush=True)

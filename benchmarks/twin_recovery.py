@@ -38,7 +38,8 @@ def main(argv=None):
     from snowjax.cli import host_devices
 
     host_devices(a.cpu_devices)  # before JAX's backend starts
-    from inversion.fit import fit, synthetic_profile
+    from inversion.fit import fit
+    from inversion.twin import synthetic_profile
     from snowjax.cli import fit_settings
     from snowjax.setup import build_column
 

@@ -1,55 +1,14 @@
-"""Fit (eta_a, eta_f, mu_g) to a measured velocity profile: Gaussian-smoothed misfit, antithetic
-gradient estimates run as one batch, optax in unconstrained coordinates, curvature uncertainty.
+"""Fit (eta_a, eta_f, mu_g) to a measured velocity profile.
 
-Why this estimator (see ``benchmarks/gradient_horizon.py`` for the measurement): the flow is
-chaotic, so ``jax.grad`` through the dynamics matches finite differences only over short horizons
-(~0.1 s) and is noise after ~1 s, while the misfit compares a time-averaged profile. We therefore
-differentiate the *smoothed* objective
+The misfit is smoothed with Gaussian noise in unconstrained coordinates; its gradient is
+estimated from antithetic pairs that run, for all starts together, as one batched rollout;
+Adam (optax) with clipping steps each start; a curvature batch at the optimum gives the
+uncertainty. The method and its derivation: ``docs/INVERSION.md``.
 
-    L_s(u) = E_eps[ L(u + s eps) ],   eps ~ N(0, I_3),
+Example::
 
-whose gradient is an expectation of function values (no backpropagation, so memory is bounded by
-one forward batch): with K antithetic pairs per start,
-
-    g = 1/K sum_k  (L(u + s eps_k) - L(u - s eps_k)) / (2 s)  eps_k.
-
-It is unbiased for grad L_s; its variance is estimated from the K per-pair terms (``grad_std`` =
-their standard deviation / sqrt(K)). The bias with respect to grad L is O(s^2) for a smooth L
-(exactly 0 for a quadratic), and tests/test_fit.py checks both facts on analytic objectives.
-All members of an iteration (starts x 2K) are one :class:`snowjax.sweep.BatchEngine` batch.
-
-Coordinates: u = (ln eta_a, ln eta_f, logit((mu_g - lo) / (hi - lo))), so any u is a valid
-parameter set. Each member starts (warm) from the final state of the same slot at the previous
-iteration: the parameters move by ~s, so a short relaxation (``relax``) replaces the transient;
-the first iteration runs a longer ``spinup`` from the spec's start.
-
-Optimiser: ``optax.chain(clip_by_global_norm(clip), adam(learning_rate))`` applied to each start
-independently (``vmap`` over starts of ``init`` and ``update``). Stopping, per start: the best
-smoothed loss of that start has not improved by more than ``rel_tol`` (relative) for
-``patience`` iterations, or ``max_iter`` is reached. Every iterate is recorded (u, parameters,
-smoothed loss and its standard error, gradient and its standard error) in the result Dataset,
-rewritten atomically after each iteration; an interrupted fit resumes from the file (the optax
-state is stored too; the flow states are not, so the resumed iteration spins up again).
-
-Uncertainty: at the best iterate (lowest smoothed loss over the last ``patience`` iterations of
-any start), a curvature batch evaluates the misfit at u* +- h eps_j (``curvature_pairs`` pairs)
-and at u*, every member continuing from one common flow (that of the best start's best-fitting
-member of the last iteration, relaxed for ``relax``; after a resume, or with ``redo_curvature``,
-the initial state with the full ``spinup``); a least-squares quadratic fit to these and to every
-member the optimiser simulated within 2 max(h, s) of u* gives the Hessian H of chi2 (the mean
-over the K' data points of squared normalised residuals). With chi2 = (1/K') sum r^2 and
-Gaussian residuals, the negative log-likelihood is K'/2 chi2, so cov(u) = (K'/2 H)^-1.
-Directions with a non-positive eigenvalue are reported as unconstrained (infinite standard
-deviation) and the eigenvectors are written out. The misfit of a chaotic flow is noisy (nearby
-parameters give different realisations), so the Fisher part alone is overconfident; the
-regression's own coefficient covariance (residual variance x (A^T A)^-1) gives, by the delta
-method, the covariance of the fitted minimum d* = -H^-1 b, which is added. When d* lies within 2
-h of u*, the estimate is moved to u* + d* (``polished``); otherwise u* is kept and |d*|^2 is
-added to the variance. Physical standard deviations use the delta method (d eta/du = eta, d mu_g
-/ du = (hi - lo) s(u)(1 - s(u))). The reported ``*_std`` is the larger of the curvature value
-and the spread of the converged starts (the fits' run-to-run scatter), so noise that the
-curvature does not see is not hidden. Where a direction is unconstrained, ``*_constrained_std``
-and ``*_conditional_std`` (:func:`partial_uncertainties`) say what the data do fix.
+    ds = fit(load_default("front"), base, FitSpec(max_iter=10), out="fit.nc")
+    float(ds["mu_g"]), float(ds["mu_g_std"])
 """
 
 from __future__ import annotations
@@ -59,7 +18,7 @@ import datetime as _dt
 import json
 import math
 import time as _time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -68,11 +27,18 @@ import numpy as np
 import optax
 import xarray as xr
 
+from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
+from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.misfit import SimulatedProfile, dense_layer, make_misfit
 from inversion.profiles import VelocityProfile
+from inversion.uncertainty import PARTIAL_DOC, location_covariance, partial_uncertainties
+from snowjax.plot import plot_fit
 
-__all__ = ["FitSpec", "to_unconstrained", "to_physical", "antithetic_gradient", "fit",
-           "quadratic_hessian", "PARAMETERS"]
+__all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvature_donor",
+           "PARAMETERS",
+           # re-exported from their own modules, for existing imports
+           "to_unconstrained", "to_physical", "jacobian_diag", "antithetic_gradient",
+           "quadratic_hessian", "location_covariance", "partial_uncertainties", "plot_fit"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
 
@@ -146,120 +112,24 @@ class FitSpec:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
 
-# -- coordinates ---------------------------------------------------------------------------
-
-def to_unconstrained(theta, mu_bounds=(0.05, 1.0)):
-    """(eta_a, eta_f, mu_g) [..., 3] -> u [..., 3]."""
-    theta = np.asarray(theta, float)
-    lo, hi = mu_bounds
-    x = (theta[..., 2] - lo) / (hi - lo)
-    return np.stack([np.log(theta[..., 0]), np.log(theta[..., 1]), np.log(x / (1.0 - x))], -1)
-
-
-def to_physical(u, mu_bounds=(0.05, 1.0)):
-    """u [..., 3] -> (eta_a, eta_f, mu_g) [..., 3]."""
-    u = np.asarray(u, float)
-    lo, hi = mu_bounds
-    s = 1.0 / (1.0 + np.exp(-u[..., 2]))
-    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), lo + (hi - lo) * s], -1)
-
-
-def jacobian_diag(u, mu_bounds=(0.05, 1.0)):
-    """d theta / d u [..., 3] (the map is diagonal)."""
-    u = np.asarray(u, float)
-    lo, hi = mu_bounds
-    s = 1.0 / (1.0 + np.exp(-u[..., 2]))
-    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), (hi - lo) * s * (1.0 - s)], -1)
-
-
-# -- estimator -----------------------------------------------------------------------------
-
-def antithetic_gradient(loss_plus, loss_minus, eps, smoothing: float):
-    """Gradient of the smoothed objective from antithetic pairs.
-
-    ``loss_plus``, ``loss_minus``: [..., K] losses at u +- s eps; ``eps``: [..., K, 3].
-    Returns (grad [..., 3], grad_std [..., 3], smoothed loss [...], its standard error [...]).
-    """
-    lp, lm, eps = np.asarray(loss_plus, float), np.asarray(loss_minus, float), np.asarray(eps)
-    k = lp.shape[-1]
-    terms = ((lp - lm) / (2.0 * smoothing))[..., None] * eps  # [..., K, 3]
-    grad = terms.mean(-2)
-    grad_std = (terms.std(-2, ddof=1) / math.sqrt(k)) if k > 1 else np.full_like(grad, np.nan)
-    pair_mean = 0.5 * (lp + lm)
-    loss = pair_mean.mean(-1)
-    loss_std = (pair_mean.std(-1, ddof=1) / math.sqrt(k)) if k > 1 else np.full_like(loss, np.nan)
-    return grad, grad_std, loss, loss_std
-
-
-def quadratic_hessian(d, loss):
-    """Least-squares quadratic L(d) = c + b.d + d.H.d / 2 through samples (d [M, n], loss [M]).
-
-    Returns (c, b [n], H [n, n]). Needs M >= 1 + n + n(n+1)/2."""
-    c, b, h, _ = quadratic_fit(d, loss)
-    return c, b, h
-
-
-def minimum_location(b, h):
-    """d* = -H^-1 b, the stationary point of the quadratic."""
-    return -np.linalg.solve(h, b)
-
-
-def location_covariance(d, loss):
-    """(d*, cov(d*)) of the fitted quadratic's minimum, from the regression's coefficient
-    covariance (residual variance x (A^T A)^-1) by the delta method; the evaluation noise of
-    the misfit (chaotic flows) enters here, not in the curvature."""
-    c, b, h, cov = quadratic_fit(d, loss)
-    n = b.size
-    iu = np.triu_indices(n)
-
-    def loc(coef):
-        bb = coef[1:1 + n]
-        hh = np.zeros((n, n))
-        hh[iu] = coef[1 + n:]
-        hh = hh + hh.T - np.diag(np.diag(hh))
-        return minimum_location(bb, hh)
-
-    coef = np.concatenate([[c], b, h[iu]])
-    d_star = loc(coef)
-    jac = np.zeros((n, coef.size))
-    for k in range(coef.size):
-        e = np.zeros(coef.size)
-        e[k] = 1e-6 * max(1.0, abs(coef[k]))
-        jac[:, k] = (loc(coef + e) - loc(coef - e)) / (2 * e[k])
-    return d_star, jac @ cov @ jac.T
-
-
-def quadratic_fit(d, loss):
-    """(c, b, H, covariance of the coefficients (c, b, upper triangle of H)) of the
-    least-squares quadratic through (d [M, n], loss [M])."""
-    d, loss = np.asarray(d, float), np.asarray(loss, float)
-    n = d.shape[1]
-    iu = np.triu_indices(n)
-    quad = np.stack([d[:, i] * d[:, j] * (0.5 if i == j else 1.0) for i, j in zip(*iu,
-                                                                                strict=True)], 1)
-    a = np.concatenate([np.ones((d.shape[0], 1)), d, quad], 1)
-    if a.shape[0] < a.shape[1]:
-        raise ValueError(f"quadratic fit needs >= {a.shape[1]} samples, got {a.shape[0]}")
-    coef, *_ = np.linalg.lstsq(a, loss, rcond=None)
-    h = np.zeros((n, n))
-    h[iu] = coef[1 + n:]
-    h = h + h.T - np.diag(np.diag(h))
-    dof = a.shape[0] - a.shape[1]
-    resid = loss - a @ coef
-    s2 = float(resid @ resid) / dof if dof > 0 else np.inf
-    with np.errstate(invalid="ignore"):
-        cov = s2 * np.linalg.pinv(a.T @ a)
-    return float(coef[0]), coef[1:1 + n], h, cov
-
-
 # -- the simulator side --------------------------------------------------------------------
+
+def fit_protocol(spec: FitSpec, transient: float):
+    """The fit's protocol: ``transient`` s, then ``spec.average`` s of snapshots (at least 2)."""
+    from snowjax.rollout import Protocol
+
+    dt_rec = spec.record_interval
+    n_av = max(2, int(round(spec.average / dt_rec)))
+    return Protocol(record_interval=dt_rec, record_duration=n_av * dt_rec, t_min=transient,
+                    t_max=transient, fixed=True, min_frames=n_av)
+
 
 class Evaluator:
     """Misfit of batches of members [B, 3] (in u) on one packing, warm-started slot by slot."""
 
     def __init__(self, profile: VelocityProfile, base, spec: FitSpec, column=None):
+        from snowjax.engine import BatchEngine
         from snowjax.setup import build_column
-        from snowjax.sweep import BatchEngine
 
         self.spec, self.base = spec, base
         if column is None:
@@ -269,57 +139,54 @@ class Evaluator:
         self.misfit = make_misfit(profile, height_mode=spec.height_mode,
                                   floor_m_s=spec.floor_m_s)
         self.n_data = int(dense_layer(profile)[1].shape[0])
-        self.chunk = max(1, int(round(spec.record_interval / base.config.dt)))
 
     def warm_states(self, ws, batch: int):
-        """``batch`` copies of the :class:`snowjax.run.WarmStart` ``ws`` (a steady flow of the
-        same column, e.g. a ``snowjax reproduce`` file's final state) as batched States."""
-        from snowjax.run import warm_state
-
-        eng = self.engine
-        one = warm_state(eng.sim, ws, eng.system, self.config, eng.start.neighbors)
-        return eng.adopt([one] * int(batch))
+        """``batch`` copies of the :class:`snowjax.engine.WarmStart` ``ws`` (a steady flow of
+        the same column, e.g. a ``snowjax reproduce`` file's final state) as batched States."""
+        one = self.engine.warm_state(ws)
+        return self.engine.adopt([one] * int(batch))
 
     def __call__(self, u, states=None, transient: float = 1.0, progress=None):
         """Losses [B] and profiles of members u [B, 3]; ``states``: batched States to start
-        from (None: the spec's start). Returns (losses, profiles, final states, error codes)."""
-        from snowjax.run import coarse_grain_frames
+        from (None: the spec's start). Returns (losses, profiles, final states, error codes).
+
+        Every member runs ``transient`` s, then averages ``spec.average`` s, through
+        :func:`snowjax.rollout.rollout` (one batch, a fixed protocol)."""
+        from snowjax.rollout import Member, Record, rollout
 
         eng = self.engine
         u = np.asarray(u, float)
         b = u.shape[0]
-        st = eng.init(b) if states is None else states
-        # pad the batch to a multiple of the device count (repeats of the last member, dropped
-        # below), so that an odd curvature batch is still split over all devices
-        pad = (-b) % len(eng.devices)
-        if pad:
-            u = np.concatenate([u, np.repeat(u[-1:], pad, 0)])
-            st = jax.tree_util.tree_map(
-                lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), st)
         theta = to_physical(u, self.spec.mu_bounds)
         params = eng.params(theta[:, 0], theta[:, 1], theta[:, 2])
-        n_tr = int(round(transient / self.spec.record_interval))
-        n_av = max(2, int(round(self.spec.average / self.spec.record_interval)))
-        for k in range(n_tr):
-            st, _ = eng.run_chunk(st, params, self.chunk)
+        protocol = fit_protocol(self.spec, transient)
+        members = [Member(dataclasses.replace(self.base, eta_a=float(theta[k, 0]),
+                                              eta_f=float(theta[k, 1]),
+                                              ground_friction=float(theta[k, 2])),
+                          jax.tree_util.tree_map(lambda v, k=k: v[k], params),
+                          start=None if states is None
+                          else jax.tree_util.tree_map(lambda x, k=k: x[k], states))
+                   for k in range(b)]
+        n_chunks = protocol.transient_chunks + protocol.n_frames
+        count = [0]
+
+        def tick(done, total, t):
+            count[0] += 1
             if progress is not None:
-                progress(k + 1, n_tr + n_av)
-        frames = []
-        for k in range(n_av):
-            st, _ = eng.run_chunk(st, params, self.chunk)
-            frames.append(eng.snapshots(st, params))
-            if progress is not None:
-                progress(n_tr + k + 1, n_tr + n_av)
-        if pad:
-            st = jax.tree_util.tree_map(lambda x: x[:b], st)
-        err = np.asarray(st.error)
+                progress(count[0], n_chunks)
+
+        results = rollout(eng, members, protocol, Record(), slots=b, refill=False,
+                          progress=tick)
+        if any(r is None or r.status == "interrupted" for r in results):
+            raise KeyboardInterrupt("fit interrupted during an iteration")
+        err = np.array([r.error_code for r in results])
+        st = eng.adopt([r.state for r in results])
         losses, profiles = np.full(b, np.nan), []
-        for m in range(b):
-            if err[m]:
+        for m, r in enumerate(results):
+            if err[m] or r.profiles is None:
                 profiles.append(None)
                 continue
-            p = coarse_grain_frames([jax.tree_util.tree_map(lambda x, m=m: x[m], f)
-                                     for f in frames], self.config)
+            p = r.profiles
             sim = SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
                                    jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
             losses[m] = float(self.misfit(sim))
@@ -430,7 +297,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ``redo_curvature``: with a finished ``out``, run its curvature batch again (every member
     from ``initial``, or cold, with the full ``spinup``; the iterates are kept) and rewrite the
     best values and uncertainties; a file still iterating is resumed as usual."""
-    from snowjax.io import read_dataset, spec_to_json, write_dataset
+    from snowjax.io import read_result, spec_to_json, write_dataset
 
     if base.rule != "smooth":
         raise ValueError("fit: the gradient needs the smooth bond rule (RunSpec.rule='smooth')")
@@ -442,7 +309,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     opt_state = jax.vmap(opt.init)(u)
     ds, first, redoing = None, 0, False
     if out is not None and out.exists():
-        ds = read_dataset(out)
+        ds = read_result(out, attrs=("snowjax_fit",))
         differ = []
         if ds.attrs.get("snowjax_fit") != spec.to_json():
             stored = json.loads(ds.attrs.get("snowjax_fit", "{}"))
@@ -705,7 +572,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     partial = partial_uncertainties(ds, lo_hi)
     for name, values in partial.items():
         for k, pname in enumerate(PARAMETERS):
-            ds[f"{pname}_{name}"] = ((), float(values[k]), {"long_name": _PARTIAL_DOC[name]})
+            ds[f"{pname}_{name}"] = ((), float(values[k]), {"long_name": PARTIAL_DOC[name]})
     ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
     ds.attrs["polished"] = int(polished)  # best = curvature-batch minimum (within 2 h of u*)
     try:
@@ -732,121 +599,3 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
             "; the others held at the best values: " + ", ".join(
             f"{nm} +- {partial['conditional_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)))
     return ds
-
-
-_PARTIAL_DOC = {
-    "conditional_std": "uncertainty of this parameter with the other free ones held at the best "
-                       "values (1/sqrt of the Fisher diagonal; inf where that is <= 0); data term "
-                       "only",
-    "constrained_std": "uncertainty within the constrained directions only (Fisher pseudo-"
-                       "inverse over the modes with eigenvalue > 0); data term only; it says "
-                       "nothing about the unconstrained directions, along which it is unbounded",
-}
-
-
-def partial_uncertainties(ds: xr.Dataset, mu_bounds=None) -> dict[str, np.ndarray]:
-    """Finite uncertainties for a fit whose full ``*_std`` may be infinite.
-
-    From the Fisher eigen-decomposition F = V diag(w) V^T that :func:`fit` stores
-    (``fisher_eigenvalues``, ``fisher_eigenvectors``, in u) and the best parameters:
-
-    - ``conditional_std``: 1/sqrt(F_ii), each parameter alone with the others held at the best
-      values (never larger than the full std; inf where F_ii <= 0);
-    - ``constrained_std``: sqrt of the diagonal of V diag(1/w, w > 0; 0 otherwise) V^T, the
-      spread that the constrained directions allow; a parameter that lies wholly along an
-      unconstrained direction gets 0 here and inf in ``*_std``, so read the two together.
-
-    Both are mapped to physical units with the coordinate Jacobian at the best point, as
-    ``*_std`` is, and both omit the regression's placement noise and the start spread that
-    ``*_std`` includes. Works on a fit file written before these variables existed."""
-    if mu_bounds is None:
-        mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
-    w = np.asarray(ds["fisher_eigenvalues"].values, float)
-    v = np.asarray(ds["fisher_eigenvectors"].values, float)
-    used = np.isfinite(w)
-    w, v = w[used], v[:, used]  # [m], [3, m]
-    theta = np.array([float(ds[name]) for name in PARAMETERS])
-    jac = jacobian_diag(to_unconstrained(theta, mu_bounds), mu_bounds)
-    fii = np.einsum("ik,k,ik->i", v, w, v)
-    free = np.abs(v).sum(1) > 0  # a fixed parameter has a zero row
-    with np.errstate(divide="ignore"):
-        cond = np.where(fii > 0, 1.0 / np.sqrt(np.where(fii > 0, fii, 1.0)), np.inf)
-        inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
-    cons = np.sqrt(np.einsum("ik,k,ik->i", v, inv_w, v))
-    cond = np.where(free, cond, 0.0)
-    return {"conditional_std": cond * jac, "constrained_std": cons * jac}
-
-
-def plot_fit(ds: xr.Dataset, path) -> Path:
-    """PNG of the fitted profile over the data."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4.5))
-    y = ds["data_height"].values
-    ax[0].errorbar(ds["data_velocity"].values, y, xerr=ds["data_velocity_std"].values, fmt="o",
-                   color="k", ms=4, label=f"data: {ds.attrs.get('profile_name', '')}")
-    if "fit_velocity" in ds:
-        yf = ds["fit_height"].values
-        ok = yf <= float(ds["fit_flow_height"]) + 1e-9
-        u, s = ds["fit_velocity"].values[ok], ds["fit_velocity_std"].values[ok]
-        chi2 = f" (chi2 {float(ds['fit_loss']):.3g})" if "fit_loss" in ds else ""
-        ax[0].plot(u, yf[ok], "C0-", label="fit" + chi2 + ": " + ", ".join(
-            f"{k} {float(ds[k]):.3g}+-{float(ds[k + '_std']):.2g}" for k in PARAMETERS))
-        ax[0].fill_betweenx(yf[ok], u - s, u + s, color="C0", alpha=0.2)
-    ax[0].set_xlabel("velocity [m/s]")
-    ax[0].set_ylabel("height above ground [m]")
-    ax[0].legend(fontsize=7, loc="upper left")
-    n = int(ds.attrs["completed_iterations"])
-    for s in ds["start"].values:  # iterations counted from 1, as the log counts them
-        ax[1].errorbar(np.arange(1, n + 1), ds["loss"].values[:n, s],
-                       yerr=ds["loss_std"].values[:n, s], marker=".", label=f"start {s}")
-    if "best_iteration" in ds.attrs:
-        it, st = int(ds.attrs["best_iteration"]), int(ds.attrs["best_start"])
-        ax[1].plot(it + 1, ds["loss"].values[it, st], "k*", ms=12, label="best iterate")
-    ax[1].set_xlabel("iteration")
-    ax[1].set_ylabel("smoothed chi2")
-    ax[1].set_yscale("log")
-    ax[1].legend(fontsize=8)
-    fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')}); data: "
-                 f"{ds.attrs.get('profile_method', '')}", fontsize=9)
-    from snowjax.plot import save_figure
-
-    return save_figure(fig, path, dpi=120, tight=True)
-
-
-def synthetic_profile(base, theta: Sequence[float], spec: FitSpec, column=None,
-                      rule: str = "exact", spread_floor: float = 0.05) -> VelocityProfile:
-    """A twin-experiment profile: the simulator (``rule``, default exact) at known parameters,
-    run with the fit's protocol (spinup, then the averaging window), sampled at 0.125 m."""
-    from snowjax.run import coarse_grain_frames
-    from snowjax.setup import build_column
-    from snowjax.sweep import BatchEngine
-
-    b = dataclasses.replace(base, rule=rule)
-    if column is None:
-        column = build_column(b.config, b.seed)
-    eng = BatchEngine(column, b)
-    params = eng.params([theta[0]], [theta[1]], [theta[2]])
-    st = eng.init(1)
-    chunk = max(1, int(round(spec.record_interval / b.config.dt)))
-    for _ in range(int(round(spec.spinup / spec.record_interval))):
-        st, _ = eng.run_chunk(st, params, chunk)
-    frames = []
-    for _ in range(max(2, int(round(spec.average / spec.record_interval)))):
-        st, _ = eng.run_chunk(st, params, chunk)
-        frames.append(jax.tree_util.tree_map(lambda x: x[0], eng.snapshots(st, params)))
-    if int(np.asarray(st.error)[0]):
-        raise RuntimeError("synthetic profile: the simulation failed")
-    p = coarse_grain_frames(frames, b.config)
-    top = 0.125 * math.floor(0.9 * p.flow_height / 0.125)
-    y = np.arange(0.125, top + 1e-9, 0.125)
-    u = np.interp(y, p.height, p.velocity)
-    s = np.fmax(np.interp(y, p.height, p.velocity_std), spread_floor)
-    return VelocityProfile(
-        y, u, s, source=f"snowjax twin experiment ({rule} rule) at eta_a={theta[0]}, "
-        f"eta_f={theta[1]}, mu_g={theta[2]}", method="synthetic, simulated",
-        name="twin", licence="generated by snowjax", dense_height_m=float(y[-1]),
-        window=(spec.spinup, spec.spinup + spec.average))

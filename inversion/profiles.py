@@ -1,43 +1,21 @@
-"""Field velocity profiles: the schema, the importer, and the files.
+"""Field velocity profiles: the schema, the reader and writer of its two file formats.
 
-A :class:`VelocityProfile` is one measured (or reconstructed) velocity profile of an avalanche's
-dense basal layer: heights above ground [K] m, mean velocity [K] m/s and its spread [K] m/s (one
-standard deviation over the averaging window), plus the metadata that says where the numbers came
-from. Every profile must say its ``source`` (a citation) and its ``method`` ("digitised from Fig
-9a with WebPlotDigitizer", "reconstructed from the paper's text, not measured", ...), and carries a
-free-text ``provenance`` into every result made from it.
+A :class:`VelocityProfile` holds heights [m], mean velocity and its spread [m/s] of one
+avalanche's dense layer, and the metadata saying where the numbers came from (``source`` and
+``method`` are required). Files: ``.csv`` (``# key: value`` metadata lines, then
+``height_m,velocity_m_s,velocity_std_m_s``) or ``.nc``; the schema is in ``data/README.md``.
+Malformed input raises :class:`ProfileError` naming what, where and what is allowed.
 
-Two file formats, chosen by extension (the schema is described in ``data/README.md``):
-
-* ``.csv``: metadata as ``# key: value`` comment lines before the header (a long value continues
-  on lines that start with ``#`` and two or more spaces), then the header
-  ``height_m,velocity_m_s,velocity_std_m_s`` and one row per height. Heights strictly increasing.
-* ``.nc``: an xarray/netCDF Dataset with coordinate ``height`` and variables ``velocity`` and
-  ``velocity_std`` (CF ``units``/``long_name``), the metadata as global attributes.
-
-The importer also reads a plain CSV digitised by a user (two or three columns, no metadata), with
-the metadata given as keyword arguments::
+Example::
 
     prof = load_profile("fig9a.csv", method="digitised from Fig 9a with WebPlotDigitizer",
                         source="Ligneau, Sovilla & Gaume, Fig 9a", default_std=1.0)
-
-and, from the command line, replaces a default profile in one command::
-
-    python -m inversion.profiles import fig9a.csv --name front --avalanche 20173032 \\
-        --window 51.8 52.3 --dense-height 2.25 --default-std 1.0 \\
-        --method "digitised from Fig 9a with WebPlotDigitizer" \\
-        --source "Ligneau, Sovilla & Gaume, Fig 9a" --licence "CC BY 4.0" \\
-        --out data/vdls_20173032_front.csv
-
-Every malformed input raises :class:`ProfileError` (a ``ValueError``) naming the problem, where it
-is (file and line, or row), and what is allowed.
+    # the command line: snowjax profile import fig9a.csv --out data/front.csv ...
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
-import hashlib
 import math
 import re
 import sys
@@ -844,81 +822,14 @@ def save_profile(profile: VelocityProfile, path: str | Path) -> Path:
     return path
 
 
-# ---------------------------------------------------------------------------------------------
-# Command line: python -m inversion.profiles import|show
-# ---------------------------------------------------------------------------------------------
-
-
-def _summary(profile: VelocityProfile) -> str:
-    meta = "\n".join(f"  {k}: {v}" for k, v in profile.metadata().items())
-    rows = "\n".join(
-        f"  {h:8.3f} m  {u:8.3f} +- {s:.3f} m/s"
-        for h, u, s in zip(profile.height, profile.velocity, profile.velocity_std, strict=True)
-    )
-    return f"{meta}\n  K = {profile.size} heights\n{rows}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m inversion.profiles``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m inversion.profiles",
-        description="Import, convert and inspect velocity profiles (schema: data/README.md).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    imp = sub.add_parser(
-        "import",
-        help="read a (digitised) CSV or netCDF profile, attach metadata, write it in the schema",
-    )
-    imp.add_argument("input", type=Path)
-    imp.add_argument("--out", type=Path, required=True, help="output file (.csv or .nc)")
-    imp.add_argument("--name")
-    imp.add_argument("--source", help="citation (required unless in the input file)")
-    imp.add_argument("--method", help="how the numbers were obtained (required likewise)")
-    imp.add_argument("--licence")
-    imp.add_argument("--avalanche")
-    imp.add_argument(
-        "--provenance", help="free text (replaces the input's); a note of the import is appended"
-    )
-    imp.add_argument("--window", nargs=2, type=float, metavar=("T_START", "T_END"))
-    imp.add_argument("--dense-height", type=float, metavar="M")
-    imp.add_argument("--default-std", type=float, metavar="M_S")
-    imp.add_argument(
-        "--columns", help="comma-separated column names in file order, e.g. velocity,height"
-    )
-    imp.add_argument("--sort", action="store_true", help="sort rows by height")
-    show = sub.add_parser("show", help="print a profile's metadata and rows")
-    show.add_argument("input", type=Path)
-    args = parser.parse_args(argv)
+    """``python -m inversion.profiles ARGS``: the same as ``snowjax profile ARGS``."""
+    from snowjax.cli import app
 
     try:
-        if args.command == "show":
-            print(_summary(load_profile(args.input)))
-            return 0
-        digest = hashlib.sha256(args.input.read_bytes()).hexdigest()[:16]
-        note = (
-            f"Imported with 'python -m inversion.profiles import' from {args.input.name} "
-            f"(sha256 {digest}...)."
-        )
-        prof = load_profile(
-            args.input,
-            name=args.name,
-            source=args.source,
-            method=args.method,
-            licence=args.licence,
-            avalanche=args.avalanche,
-            provenance=args.provenance,
-            window=tuple(args.window) if args.window else None,
-            dense_height_m=args.dense_height,
-            default_std=args.default_std,
-            columns=args.columns.split(",") if args.columns else None,
-            sort=args.sort,
-        )
-        prof = replace(prof, provenance=f"{prof.provenance} {note}".strip())
-        save_profile(prof, args.out)
-    except (ProfileError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out} ({prof.size} heights, method: {prof.method})")
+        app(["profile", *(sys.argv[1:] if argv is None else argv)], prog_name="snowjax")
+    except SystemExit as e:
+        return int(e.code or 0)
     return 0
 
 

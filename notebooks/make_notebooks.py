@@ -61,7 +61,7 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             "curvature uncertainties (see the module docstring).\n\n"
             "**The default profile is reconstructed from the paper's text, not measured** (its "
             "`method` field says so, and so does every result derived from it). Replace it "
-            "with a digitised profile: `python -m inversion.profiles import my.csv ...` "
+            "with a digitised profile: `snowjax profile import my.csv ...` "
             "(data/README.md).\n\n"
             f"The paper's choice for this profile: {paper}."),
         nbf.v4.new_code_cell(SETUP),

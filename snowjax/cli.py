@@ -57,20 +57,29 @@ def run(
     t_max: float = typer.Option(None, "--t-max", help="longest transient before recording [s]"),
     quick: bool = typer.Option(False, "--quick", help="small system, short run (CI-sized)"),
     from_file: Path = typer.Option(None, "--from", help="rerun the spec stored in a result file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="run again even if OUT holds a "
+                                   "finished run (an interrupted one is resumed without it)"),
+    checkpoint_every: float = typer.Option(300.0, "--checkpoint-every", help="wall seconds "
+                                           "between checkpoints (OUT.checkpoint)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
-    """Run one flow to steady state, record 10 s and write the profiles as netCDF."""
-    from .io import read_dataset, result_to_dataset, spec_from_dataset, write_dataset
+    """Run one flow to steady state, record 10 s and write the profiles as netCDF.
+
+    SIGTERM and Ctrl-C write OUT with status "interrupted"; the same command resumes it (from
+    the last checkpoint after a kill)."""
+    from .checkpoint import CheckpointError
+    from .io import read_result, spec_from_dataset
     from .params import ParameterError
     from .rollout import SimulationError
-    from .run import RunSpec
-    from .run import run as run_flow
+    from .run import Done, RunSpec, run_to_file
     from .scenarios import get_scenario
     from .setup import Start
 
+    if not checkpoint_every > 0:
+        _fail(f"--checkpoint-every must be > 0 s, got {checkpoint_every}")
     try:
         if from_file is not None:
-            spec = spec_from_dataset(read_dataset(from_file))
+            spec = spec_from_dataset(read_result(from_file, attrs=("snowjax_spec",)))
         elif scenario is not None:
             sc = get_scenario(scenario)
             spec = RunSpec(eta_a=sc.eta_a, eta_f=sc.eta_f, ground_friction=sc.ground_friction,
@@ -102,13 +111,15 @@ def run(
             changes["name"] = "custom"
         spec = dataclasses.replace(spec, **changes)
         _ = Start  # re-exported for --from specs
-        result = run_flow(spec, progress=progress)
-    except (ParameterError, ValueError) as e:
+        result, ds = run_to_file(spec, out, progress=progress, overwrite=overwrite,
+                                 checkpoint_every=checkpoint_every)
+    except Done as e:
+        typer.echo(str(e))
+        return
+    except (ParameterError, ValueError, CheckpointError) as e:
         _fail(str(e))
     except SimulationError as e:
         _fail(f"simulation failed: {e}")
-    ds = result_to_dataset(result)
-    write_dataset(ds, out)
     msg = (f"{spec.name}: {result.status}; {result.steps} steps in {result.wall_time:.1f} s "
            f"wall ({result.wall_time / max(result.steps, 1) * 1e6:.0f} us/step incl. set-up); "
            f"wrote {out}")
@@ -124,6 +135,8 @@ def run(
                     f"max {v[ok].max():.2f} m/s; flow height {top:.2f} m")
     typer.echo(msg)
     if result.status == "interrupted":
+        typer.echo(f"interrupted at t = {result.times[-1] if result.times.size else 0:.4g} s; "
+                   "run the same command again to resume")
         raise typer.Exit(130)
 
 
@@ -137,22 +150,23 @@ def plot(
 ):
     """Figures of a result: profiles next to the paper's values (run), the Fig 4-like grid and
     regime map (sweep), or the fitted profile over the data (fit)."""
-    from .io import read_dataset
+    from .io import FileError, read_result
     from .plot import plot_result
     from .scenarios import SCENARIOS
 
-    if not result.exists():
-        _fail(f"no such result file: {result}")
-    ds = read_dataset(result)
+    try:
+        ds = read_result(result)
+        other = read_result(compare, attrs=("snowjax_sweep",)) if compare is not None else None
+    except FileError as e:
+        _fail(str(e))
     out = out or result.with_suffix(".png")
     if "eta_a" in ds.dims:
         from .regimes import plot_sweep
 
-        other = read_dataset(compare) if compare is not None else None
         typer.echo(f"wrote {plot_sweep(ds, out, compare=other)}")
         return
     if "snowjax_fit" in ds.attrs:
-        from inversion.fit import plot_fit
+        from .plot import plot_fit
 
         typer.echo(f"wrote {plot_fit(ds, out)}")
         return
@@ -253,8 +267,8 @@ def sweep(
 
     host_devices(devices)
     from .params import ParameterError
-    from .run import RunSpec
     from .setup import Start
+    from .spec import RunSpec
     from .sweep import SweepSpec, run_sweep
 
     try:
@@ -303,9 +317,12 @@ def sweep(
     except (ParameterError, ValueError) as e:
         _fail(str(e))
     status = [s for s in ds["status"].values.ravel() if s != "not-requested"]
-    done = sum(1 for s in status if s != "pending")
+    done = sum(1 for s in status if s not in ("pending", "interrupted"))
     typer.echo(f"sweep: {done}/{len(status)} members done "
                f"({sum(1 for s in status if s.startswith('failed'))} failed); wrote {out}")
+    if "interrupted" in status:
+        typer.echo("interrupted: run the same command again to resume")
+        raise typer.Exit(130)
 
 
 FIT_QUICK_CONFIG = dict(length=0.96, height=0.8)
@@ -317,8 +334,8 @@ def fit_settings(quick: bool):
     average, cold every iteration: a non-steady flow, for CI, notebooks and demonstrations)."""
     from inversion.fit import FitSpec
 
-    from .run import RunSpec
     from .setup import Start
+    from .spec import RunSpec
 
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
     if quick:
@@ -366,10 +383,10 @@ def fit(
 
     host_devices(devices)
     from inversion.fit import fit as run_fit
-    from inversion.fit import plot_fit
     from inversion.profiles import DEFAULT_PROFILES, ProfileError, load_default, load_profile
 
     from .params import ParameterError
+    from .plot import plot_fit
 
     try:
         prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
@@ -390,17 +407,20 @@ def fit(
                    + (" [quick: short non-steady runs, not a physical fit]" if quick else ""))
         initial = None
         if warm_from is not None:
-            from .io import read_dataset, warm_start_from_dataset
+            from .io import read_result, warm_start_from_dataset
 
             if not Path(warm_from).is_file():
                 _fail(f"--warm-from: no such file {warm_from}")
-            initial = warm_start_from_dataset(read_dataset(warm_from), str(warm_from))
+            initial = warm_start_from_dataset(read_result(warm_from, attrs=()), str(warm_from))
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
-        ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
-                     progress=progress,
-                     initial_source=str(warm_from) if warm_from is not None else "",
-                     redo_curvature=redo_curvature)
+        from .rollout import terminate_as_interrupt
+
+        with terminate_as_interrupt():
+            ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
+                         progress=progress,
+                         initial_source=str(warm_from) if warm_from is not None else "",
+                         redo_curvature=redo_curvature)
     except (ProfileError, ParameterError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
@@ -410,3 +430,74 @@ def fit(
     typer.echo("fit: " + ", ".join(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + '_std']):.2g}"
                                    for k in ("eta_a", "eta_f", "mu_g"))
                + f"; wrote {out} and {path}")
+
+
+profile_app = typer.Typer(help="Import, convert and inspect velocity profiles (schema: "
+                          "data/README.md).", no_args_is_help=True, add_completion=False)
+app.add_typer(profile_app, name="profile")
+
+
+@profile_app.command("import")
+def profile_import(
+    source_file: Path = typer.Argument(..., metavar="INPUT", help="a (digitised) CSV or "
+                                       "netCDF profile"),
+    out: Path = typer.Option(..., "--out", help="output file (.csv or .nc)"),
+    name: str = typer.Option(None, "--name"),
+    source: str = typer.Option(None, "--source", help="citation (required unless in the input "
+                               "file)"),
+    method: str = typer.Option(None, "--method", help="how the numbers were obtained (required "
+                               "likewise)"),
+    licence: str = typer.Option(None, "--licence"),
+    avalanche: str = typer.Option(None, "--avalanche"),
+    provenance: str = typer.Option(None, "--provenance", help="free text (replaces the "
+                                   "input's); a note of the import is appended"),
+    window: tuple[float, float] | None = typer.Option(None, "--window",
+                                               metavar="T_START T_END",
+                                               help="averaging window [s]"),
+    dense_height: float = typer.Option(None, "--dense-height", metavar="M",
+                                       help="top of the dense layer [m]"),
+    default_std: float = typer.Option(None, "--default-std", metavar="M_S",
+                                      help="spread for every point when the file has none "
+                                      "[m/s]"),
+    columns: str = typer.Option(None, "--columns", help="comma-separated column names in file "
+                                "order, e.g. velocity,height"),
+    sort: bool = typer.Option(False, "--sort", help="sort rows by height"),
+):
+    """Read a profile, attach its metadata and write it in the schema."""
+    import dataclasses as dc
+    import hashlib
+
+    from inversion.profiles import ProfileError, load_profile, save_profile
+
+    try:
+        digest = hashlib.sha256(source_file.read_bytes()).hexdigest()[:16]
+        prof = load_profile(
+            source_file, name=name, source=source, method=method, licence=licence,
+            avalanche=avalanche, provenance=provenance,
+            window=None if not window or window[0] is None else tuple(window),
+            dense_height_m=dense_height,
+            default_std=default_std, columns=columns.split(",") if columns else None, sort=sort)
+        note = (f"Imported with 'snowjax profile import' from {source_file.name} "
+                f"(sha256 {digest}...).")
+        prof = dc.replace(prof, provenance=f"{prof.provenance} {note}".strip())
+        save_profile(prof, out)
+    except (ProfileError, OSError) as err:
+        _fail(str(err))
+    typer.echo(f"wrote {out} ({prof.size} heights, method: {prof.method})")
+
+
+@profile_app.command("show")
+def profile_show(source_file: Path = typer.Argument(..., metavar="INPUT")):
+    """Print a profile's metadata and rows."""
+    from inversion.profiles import ProfileError, load_profile
+
+    try:
+        prof = load_profile(source_file)
+    except (ProfileError, OSError) as err:
+        _fail(str(err))
+    meta = "\n".join(f"  {k}: {v}" for k, v in prof.metadata().items())
+    rows = "\n".join(f"  {h:8.3f} m  {u:8.3f} +- {s:.3f} m/s"
+                     for h, u, s in zip(prof.height, prof.velocity, prof.velocity_std,
+                                        strict=True))
+    typer.echo(f"{meta}\n  K = {prof.size} heights\n{rows}")
+

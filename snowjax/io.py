@@ -23,7 +23,8 @@ from .params import Config, Params
 from .setup import Start
 
 __all__ = ["result_to_dataset", "write_dataset", "read_dataset", "spec_from_dataset",
-           "spec_to_json", "spec_from_json", "add_final_state", "warm_start_from_dataset"]
+           "spec_to_json", "spec_from_json", "add_final_state", "warm_start_from_dataset",
+           "read_result", "FileError"]
 
 # name -> (units, long_name)
 PROFILE_VARS = {
@@ -77,7 +78,7 @@ def spec_to_json(spec) -> str:
 
 
 def spec_from_json(text: str):
-    from .run import RunSpec
+    from .spec import RunSpec
 
     d = json.loads(text)
     d["start"] = Start(**d["start"])
@@ -86,16 +87,32 @@ def spec_from_json(text: str):
     return RunSpec(**d)
 
 
+TIME_UNITS = "seconds since 2000-01-01 00:00:00"
+
+
+def time_attrs() -> dict:
+    """CF attributes of the simulated clock: seconds since an arbitrary epoch (CF time
+    coordinates need one); :func:`read_dataset` keeps the values in seconds."""
+    return {"units": TIME_UNITS, "calendar": "proleptic_gregorian", "standard_name": "time",
+            "axis": "T", "long_name": "simulated time (s from the flow's start; the date is "
+                                      "only the epoch CF asks for)"}
+
+
+def height_attrs() -> dict:
+    """CF attributes of the ``height`` coordinate (slope-normal, above the ground-disk centres)."""
+    return {"units": "m", "standard_name": "height", "axis": "Z", "positive": "up",
+            "long_name": "height above the ground-disk centres (y = 0), slope normal"}
+
+
 def result_to_dataset(result) -> xr.Dataset:
+    """The Dataset of a :class:`snowjax.rollout.RunResult`: profiles on ``height``, series on
+    ``time``, the spec and derived parameters as attributes."""
     spec = result.spec
     prof = result.profiles
     data_vars = {}
-    coords = {"time": ("time", np.asarray(result.times, float),
-                       {"units": "s", "long_name": "simulated time", "standard_name": "time"})}
+    coords = {"time": ("time", np.asarray(result.times, float), time_attrs())}
     if prof is not None:
-        coords["height"] = ("height", np.asarray(prof.height, float), {
-            "units": "m", "long_name": "height above the ground-disk centres (y = 0), slope normal",
-            "positive": "up"})
+        coords["height"] = ("height", np.asarray(prof.height, float), height_attrs())
         for name, (units, long_name) in PROFILE_VARS.items():
             if hasattr(prof, name):
                 data_vars[name] = ("height", np.asarray(getattr(prof, name), float),
@@ -155,8 +172,11 @@ def write_dataset(ds: xr.Dataset, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".part")
+    # CF: coordinate variables carry no _FillValue
+    encoding = {name: {"_FillValue": None} for name in ds.coords
+                if ds[name].dtype.kind in "fiu"}
     try:
-        ds.to_netcdf(tmp, engine="netcdf4")
+        ds.to_netcdf(tmp, engine="netcdf4", encoding=encoding)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -165,8 +185,34 @@ def write_dataset(ds: xr.Dataset, path) -> Path:
 
 
 def read_dataset(path) -> xr.Dataset:
-    with xr.open_dataset(path, engine="netcdf4") as ds:
+    """The Dataset at ``path``, loaded; times stay in seconds (``decode_times=False``)."""
+    with xr.open_dataset(path, engine="netcdf4", decode_times=False) as ds:
         return ds.load()
+
+
+class FileError(ValueError):
+    """A result file that is missing, not netCDF, or not written by snowjax."""
+
+
+def read_result(path, attrs: tuple = ("snowjax_spec", "snowjax_sweep", "snowjax_fit")):
+    """The Dataset at ``path``, or FileError with a one-line reason.
+
+    Args:
+      path: a netCDF file; attrs: it must carry one of these global attributes.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileError(f"{path}: no such file")
+    if path.is_dir():
+        raise FileError(f"{path}: is a directory, not a result file")
+    try:
+        ds = read_dataset(path)
+    except Exception as e:  # noqa: BLE001 - netCDF4/HDF5/xarray raise many kinds
+        raise FileError(f"{path}: not a readable netCDF file ({type(e).__name__})") from None
+    if attrs and not any(a in ds.attrs for a in attrs):
+        raise FileError(f"{path}: not a snowjax result file (none of the attributes "
+                        f"{', '.join(attrs)})")
+    return ds
 
 
 def spec_from_dataset(ds: xr.Dataset):
@@ -205,7 +251,7 @@ FINAL_STATE_VARS = ("final_position", "final_velocity", "final_angular_velocity"
 def warm_start_from_dataset(ds: xr.Dataset, source: str = "the Dataset"):
     """The final particle state stored in a result (the ``final_*`` variables that
     ``snowjax reproduce`` writes) as a :class:`snowjax.run.WarmStart`."""
-    from .run import WarmStart
+    from .engine import WarmStart
     from .state import ContactHistory
 
     missing = [v for v in FINAL_STATE_VARS if v not in ds] + (

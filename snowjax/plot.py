@@ -10,7 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_result", "plot_particles", "save_figure"]
+__all__ = ["plot_result", "plot_particles", "save_figure", "plot_scenario_job", "plot_fig7",
+           "plot_fig10", "plot_fit"]
 
 
 def save_figure(fig, path, dpi: int = 110, tight: bool = False) -> Path:
@@ -111,3 +112,148 @@ def plot_particles(position, radius, mobile, pairs, bond, length, path, velocity
     ax.set_ylabel("y [m]")
     ax.set_title(title + f" ({int(sel.sum())} bonds)")
     return save_figure(fig, path)
+
+
+# -- the reproduction's figures
+
+def plot_scenario_job(job, ds, out: Path):
+    """The profile and particle figures of a reproduction scenario job, into ``out``."""
+    from .scenarios import SCENARIOS
+
+    n = int(job.key.split("_")[1])
+    plot_result(ds, out / f"{job.key}.png", paper=SCENARIOS[n].paper,
+                title=f"{job.key} ({ds.attrs.get('status')}, {ds.attrs.get('reproduce_mode')})")
+    plot_particles(ds["final_position"].values, ds["final_radius"].values,
+                   ds["final_mobile"].values.astype(bool), ds["final_pairs"].values,
+                   ds["final_bond"].values, float(ds.attrs["config_length"]),
+                   out / f"{job.key}_particles.png", velocity=ds["final_velocity"].values,
+                   title=job.key)
+
+
+def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
+    """Fig 7 analogue. ``failed``: the Fig 7a Jobs that failed; each is drawn as a cross on the
+    axis at its mu_g, and the line is broken there instead of joining its neighbours."""
+    from .analysis import recording_mean_velocity
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    marked = False
+    for v_ini, color in ((0.0, "k"), (1.0, "r")):
+        pts = sorted((ds.attrs["mu_g"], recording_mean_velocity(ds))
+                     for key, ds in results.items() if key.startswith(f"fig7a_v{v_ini:g}_"))
+        bad = sorted(j.spec.ground_friction for j in failed
+                     if j.key.startswith(f"fig7a_v{v_ini:g}_"))
+        pts = sorted(pts + [(mu, np.nan) for mu in bad])  # NaN breaks the line
+        if pts:
+            a.plot(*zip(*pts, strict=True), "o-", color=color, label=f"V_ini = {v_ini:g} m/s")
+        if bad:
+            a.plot(bad, np.zeros(len(bad)), "x", color=color, ms=9, mew=2, clip_on=False,
+                   label=None if marked else "run failed (no result)")
+            marked = True
+    a.axvline(0.09, color="k", ls=":", label="paper: starts below mu_g 0.09 (V_ini = 0)")
+    a.axvline(0.4, color="r", ls=":", label="paper: stops above mu_g 0.4 (V_ini = 1)")
+    a.set_xlabel("ground friction mu_g")
+    a.set_ylabel("mean velocity over the recording [m/s]")
+    a.legend(fontsize=7)
+    decays = sorted((ds.attrs["start_v_ini"], ds) for key, ds in results.items()
+                    if key.startswith("fig7b_"))
+    for v_ini, ds in decays:
+        b.plot(ds["time"], ds["mean_velocity"], label=f"V_ini = {v_ini:g} m/s")
+    b.axhline(2.0, color="k", ls=":", label="paper: all decay to ~2 m/s")
+    b.set_xlabel("time [s]")
+    b.set_ylabel("mean velocity [m/s]")
+    b.legend(fontsize=7)
+    fig.suptitle(f"Fig 7 analogue (eta_f = 0.1, eta_a = 10; {mode.name} mode)")
+    path = out / "fig7.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_fig10(ds, before, out: Path, mode) -> Path:
+    """Fig 10 analogue: profiles through time, velocities and the ramped numbers."""
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(9, 10), constrained_layout=True, sharex=True)
+    if "profile_velocity" in ds:
+        t, y = ds["profile_time"].values, ds["profile_height"].values
+        mesh = a.pcolormesh(t, y, ds["profile_velocity"].values.T, shading="nearest")
+        fig.colorbar(mesh, ax=a, label="u_x [m/s]")
+        a.plot(t, ds["profile_flow_height"], "w--", lw=1, label="flow height")
+        a.legend(fontsize=7)
+    a.set_ylabel("height [m]")
+    for src, lab in ((before, "scenario 1"), (ds, "transition")):
+        if src is None:
+            continue
+        b.plot(src["time"], src["max_velocity"], color="darkred", lw=1,
+               label=f"max ({lab})" if lab == "transition" else None)
+        b.plot(src["time"], src["mean_velocity"], color="red", lw=1,
+               label=f"mean ({lab})" if lab == "transition" else None)
+    b.set_ylabel("velocity [m/s]")
+    b.legend(fontsize=7)
+    t0, t1 = ds.attrs["ramp_t0_s"], ds.attrs["ramp_t1_s"]
+    tt = ds["time"].values
+    if before is not None:
+        tt = np.concatenate([before["time"].values, tt])
+    s = np.clip((tt - t0) / (t1 - t0), 0, 1)
+    sig = ds.attrs["sigma_ref_Pa"]
+    r_mean = 0.5 * (ds.attrs["config_r_min"] + ds.attrs["config_r_max"])
+
+    def lin(name):
+        return ds.attrs[f"ramp_{name}_start"] + s * (ds.attrs[f"ramp_{name}_end"]
+                                                     - ds.attrs[f"ramp_{name}_start"])
+
+    c.semilogy(tt, sig / lin("bond_strength"), label="eta_f = <sigma> / sigma_b")
+    c.semilogy(tt, sig * 2 * r_mean / lin("bond_force"), label="eta_a = <sigma> A / F_a")
+    c2 = c.twinx()
+    c2.plot(tt, lin("ground_friction"), "g-", label="mu_g")
+    c2.set_ylabel("mu_g", color="g")
+    c.set_xlabel("time [s]")
+    c.legend(fontsize=7, loc="center left")
+    for ax in (a, b, c):
+        ax.axvspan(t0, t1, color="0.9", zorder=-1)
+    fig.suptitle(f"Fig 10 analogue: scenario 1 -> 7 ramp over {t1 - t0:g} s ({mode.name} mode)")
+    path = out / "fig10.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# -- fits
+
+def plot_fit(ds, path) -> Path:
+    """PNG of the fitted profile over the data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.5))
+    y = ds["data_height"].values
+    ax[0].errorbar(ds["data_velocity"].values, y, xerr=ds["data_velocity_std"].values, fmt="o",
+                   color="k", ms=4, label=f"data: {ds.attrs.get('profile_name', '')}")
+    if "fit_velocity" in ds:
+        yf = ds["fit_height"].values
+        ok = yf <= float(ds["fit_flow_height"]) + 1e-9
+        u, s = ds["fit_velocity"].values[ok], ds["fit_velocity_std"].values[ok]
+        chi2 = f" (chi2 {float(ds['fit_loss']):.3g})" if "fit_loss" in ds else ""
+        ax[0].plot(u, yf[ok], "C0-", label="fit" + chi2 + ": " + ", ".join(
+            f"{k} {float(ds[k]):.3g}+-{float(ds[k + '_std']):.2g}"
+            for k in ("eta_a", "eta_f", "mu_g")))
+        ax[0].fill_betweenx(yf[ok], u - s, u + s, color="C0", alpha=0.2)
+    ax[0].set_xlabel("velocity [m/s]")
+    ax[0].set_ylabel("height above ground [m]")
+    ax[0].legend(fontsize=7, loc="upper left")
+    n = int(ds.attrs["completed_iterations"])
+    for s in ds["start"].values:  # iterations counted from 1, as the log counts them
+        ax[1].errorbar(np.arange(1, n + 1), ds["loss"].values[:n, s],
+                       yerr=ds["loss_std"].values[:n, s], marker=".", label=f"start {s}")
+    if "best_iteration" in ds.attrs:
+        it, st = int(ds.attrs["best_iteration"]), int(ds.attrs["best_start"])
+        ax[1].plot(it + 1, ds["loss"].values[it, st], "k*", ms=12, label="best iterate")
+    ax[1].set_xlabel("iteration")
+    ax[1].set_ylabel("smoothed chi2")
+    ax[1].set_yscale("log")
+    ax[1].legend(fontsize=8)
+    fig.suptitle(f"snowjax fit ({ds.attrs.get('status', '')}); data: "
+                 f"{ds.attrs.get('profile_method', '')}", fontsize=9)
+    from snowjax.plot import save_figure
+
+    return save_figure(fig, path, dpi=120, tight=True)

@@ -1,17 +1,14 @@
 """Flow regimes of a sweep (the paper's Fig 4 map) and the figure of its profile grid.
 
-Criterion (the one :func:`snowjax.reproduce.classify_shape` applies to every profile; thresholds
-are documented there): over the flow body (heights with material up to the flow height), with
-u_b the basal and u_s the surface velocity and Delta = u_s - u_b,
+Each member's profile is named by :func:`snowjax.analysis.classify_shape` and merged into the
+four regimes of Fig 4: ``sheared`` (shear through the depth: Bagnold, inverted or sheared),
+``two-layer`` (a sheared basal layer under a block), ``plug`` (the column slides as a block on
+the ground) and ``stopped``; a member that failed or is not finished is ``failed`` /
+``pending``. The tests and thresholds: docs/MODEL.md §10.
 
-* ``stopped``: max |u| < 0.1 m/s;
-* ``plug``: |Delta| < 0.15 |u_s| (the column slides as a block on the ground);
-* ``two-layer``: the height y90 where u reaches u_b + 0.9 Delta is at most half the flow height
-  (a sheared basal layer under a block);
-* ``sheared``: otherwise (shear through the depth; the reproduce tables split it further into
-  Bagnold-like and linear, merged here as the paper's Fig 4 does).
+Example::
 
-A member that failed or is not finished is ``failed`` / ``pending``.
+    regime_map(xr.open_dataset("sweep.nc"))  # [eta_a, eta_f, mu_g] regime names
 """
 
 from __future__ import annotations
@@ -21,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from .reproduce import classify_shape
+from .analysis import classify_shape
 
 REGIMES = ("sheared", "two-layer", "plug", "stopped")
 _MERGE = {"Bagnold": "sheared", "sheared": "sheared", "inverted": "sheared"}

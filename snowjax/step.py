@@ -1,18 +1,12 @@
 """One time step, as a pure function of (state, parameters): ``init_fn, step_fn = simulator(...)``.
 
-Integration is PFC's central-difference (leapfrog) scheme: velocities live at half steps,
-
-    v(t + dt/2) = v(t - dt/2) + dt F(t) / m,   x(t + dt) = x(t) + dt v(t + dt/2),
-
-and likewise for rotation with I = m r^2 / 2. Ground disks never move. Forces at t use positions
-at t and velocities at t - dt/2 (dashpots and incremental springs), as in PFC.
-
-Forces come from the contact table (:mod:`snowjax.table`): each disk evaluates the pairs of its
-own row, every pair in the canonical order (lower index first) so that the copies of a pair in
-both rows are bitwise equal, and sums its row; no scatter. Each step first checks the neighbour
-criterion (:mod:`snowjax.neighbors`) and rebuilds the table with ``lax.cond`` when needed,
-carrying the contact history over. Failures are flags in
-``State.error`` that the host checks between compiled chunks (see :mod:`snowjax.rollout`).
+Leapfrog (PFC's central difference): velocities live at half steps, and forces at t use the
+positions at t and the velocities at t - dt/2; ground disks never move (docs/MODEL.md §7).
+Forces come from the contact table (:mod:`snowjax.table`), one evaluation per pair. Each step
+checks the neighbour criterion (:mod:`snowjax.neighbors`) and rebuilds the table with
+``lax.cond`` when needed, carrying the contact history over. Failures are bits of
+``State.error`` that the host checks between compiled chunks (:mod:`snowjax.engine`,
+:mod:`snowjax.rollout`). How the table step is laid out: docs/NOTES.md §4.
 """
 
 from __future__ import annotations
@@ -41,6 +35,7 @@ class Simulator(NamedTuple):
     builder: TableBuilder
     system: System
     config: Config
+    rule: object = None
 
 
 def kinetic_energy(state: State, system: System):
@@ -59,21 +54,20 @@ def needs_rebuild(state: State, sim: Simulator):
 
 
 def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -> Simulator:
-    """Build the pure functions of a simulation.
+    """Build the pure functions of a simulation (``rule``: a :mod:`snowjax.rules` rule).
 
-    ``init_fn(position, velocity, omega=None, bonded=False, extra_capacity=0) -> State`` runs on
-    the host (it allocates the contact table). ``step_fn(state, params, token=None) -> State``
-    is pure and jit-able; ``params`` is a :class:`snowjax.params.Params` or a schedule
-    (anything with ``.at(time) -> Params``); ``token``, any int >= 0 (default: the state's
-    step), only drives the compiler barriers of the pair law: under ``vmap`` pass an unbatched
-    one (``in_axes=None``), or the barriers become selects and the step runs slower.
-    ``rebuild_fn(state) -> State`` forces a neighbour rebuild.
+    Returns a :class:`Simulator` with
+      ``init_fn(position [N, 2] m, velocity [N, 2] m s-1, omega=None, extra_capacity=0,
+      history=None, neighbors=None) -> State``, on the host (it allocates the contact table);
+      ``step_fn(state, params, token=None) -> State``, pure and jit-able; ``params`` is a
+      :class:`snowjax.params.Params` or a schedule (``.at(time) -> Params``); ``token`` (int
+      >= 0, default the state's step) drives the pair law's compiler barriers: under ``vmap``
+      pass an unbatched one (``in_axes=None``), or the step runs slower;
+      ``rebuild_fn(state) -> State``, a forced neighbour rebuild.
 
-    ``auto_rebuild=False`` leaves the rebuild to the caller: ``step_fn`` still records the
-    criterion and flags a stale list, but never rebuilds. Batched drivers need this: under
-    ``vmap`` the per-member ``lax.cond`` becomes a select that rebuilds every member every step,
-    so :mod:`snowjax.sweep` decides once per step for the whole batch, outside ``vmap``, with
-    :func:`needs_rebuild`.
+    ``auto_rebuild=False``: ``step_fn`` records the criterion and flags a stale table but never
+    rebuilds; batched drivers (:class:`snowjax.engine.BatchEngine`) decide outside ``vmap``
+    with :func:`needs_rebuild` (docs/NOTES.md §4).
     """
     n = int(system.radius.shape[0])
     builder = table_builder(config, np.asarray(system.radius), np.asarray(system.mass),
@@ -166,7 +160,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             error=state.error | err.astype(jnp.int32),
         )
 
-    return Simulator(init_fn, step_fn, rebuild, builder, system, config)
+    return Simulator(init_fn, step_fn, rebuild, builder, system, config, rule)
 
 
 def _table_forces(state: State, nbr, n_rows: int, system: System, params, config: Config, rule,

@@ -16,10 +16,10 @@ from inversion.fit import (
     jacobian_diag,
     partial_uncertainties,
     quadratic_hessian,
-    synthetic_profile,
     to_physical,
     to_unconstrained,
 )
+from inversion.twin import synthetic_profile
 
 
 def _estimate(fun, u, smoothing, pairs, rng):

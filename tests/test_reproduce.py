@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from snowjax import analysis as A
 from snowjax import reproduce as R
 from snowjax.cli import app
 from snowjax.io import read_dataset
+from snowjax.plot import plot_fig7
 
 slow = pytest.mark.slow  # the tests that share the quick reproduction
 
@@ -28,7 +30,7 @@ def quick(tmp_path_factory):
 
 def metrics(out, key):
     ds = read_dataset(out / f"{key}.nc")
-    m = R.profile_metrics(ds["height"].values, ds["velocity"].values, ds.attrs["flow_height_m"],
+    m = A.profile_metrics(ds["height"].values, ds["velocity"].values, ds.attrs["flow_height_m"],
                           ds["bond_fraction"].values, ds["density"].values)
     return ds, m
 
@@ -77,7 +79,7 @@ def test_scenario_1_is_sheared(quick):
 @slow
 def test_scenario_7_is_nearly_uniform_in_height(quick):
     ds, m = metrics(quick[0], "scenario_7")
-    assert R.recording_mean_velocity(ds) > R.V_STOPPED  # a moving plug, not a stopped pile
+    assert A.recording_mean_velocity(ds) > A.V_STOPPED  # a moving plug, not a stopped pile
     assert m.shape == "plug"
     assert abs(m.surface_velocity - m.slip_velocity) < 0.15 * m.surface_velocity
 
@@ -91,7 +93,7 @@ def test_scenario_2_is_slower_than_scenario_1(quick):
     steady-state claim."""
     ds1, m1 = metrics(quick[0], "scenario_1")
     ds2, m2 = metrics(quick[0], "scenario_2")
-    assert R.recording_mean_velocity(ds2) < R.recording_mean_velocity(ds1)
+    assert A.recording_mean_velocity(ds2) < A.recording_mean_velocity(ds1)
     assert m2.surface_velocity < m1.surface_velocity
 
 
@@ -113,7 +115,7 @@ def test_higher_ground_friction_is_not_faster(quick):
         pts = []
         for mu in R.QUICK.fig7_mu_g:
             ds = read_dataset(out / f"fig7a_v{v_ini}_mug{mu:.2f}.nc")
-            pts.append((mu, R.recording_mean_velocity(ds)))
+            pts.append((mu, A.recording_mean_velocity(ds)))
         v = np.array([p[1] for p in sorted(pts)])
         assert np.all(np.diff(v) <= 0.05 * np.abs(v[:-1]) + 0.05), (v_ini, pts)
 
@@ -175,7 +177,7 @@ H = 1.1
 ])
 def test_shape_classifier(name, u, shape):
     u = np.where(Y > 0, u, np.nan)
-    got, share, y90 = R.classify_shape(Y, u, H)
+    got, share, y90 = A.classify_shape(Y, u, H)
     assert got == shape, (name, share, y90)
     if shape == "two-layer":
         assert 0.3 < y90 < 0.45
@@ -184,7 +186,7 @@ def test_shape_classifier(name, u, shape):
 def test_slip_and_surface_velocity_definitions():
     u = np.where(Y > 0, 1.0 + Y * 10, np.nan)
     u[-2:] = 99.0  # saltation above the flow height is left out of the surface velocity
-    m = R.profile_metrics(Y, u, 0.9)
+    m = A.profile_metrics(Y, u, 0.9)
     assert m.slip_velocity == pytest.approx(1.0 + 0.08 * 10)
     assert m.surface_velocity == pytest.approx(1.0 + 0.88 * 10)
     assert m.max_velocity == 99.0
@@ -249,7 +251,7 @@ def test_batched_fig7_jobs_equal_the_one_by_one_runs(tmp_path):
     for key in keys:
         b = read_dataset(tmp_path / "batch" / f"{key}.nc")
         a = read_dataset(tmp_path / "alone" / f"{key}.nc")
-        assert "run_queue" in b.attrs["reproduce_engine"]
+        assert "rollout" in b.attrs["reproduce_engine"]
         assert "run.run" in a.attrs["reproduce_engine"]
         for name in ("mu_g", "start_v_ini", "bond_force_F_a_N", "steps", "frames"):
             assert b.attrs[name] == a.attrs[name], (key, name)
@@ -302,7 +304,7 @@ def test_fig7_marks_a_failed_member_and_breaks_its_line(tmp_path, monkeypatch):
     seen = {}
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
                         lambda self, path, **kw: seen.setdefault("fig", self))
-    R.plot_fig7(results, tmp_path, mode, failed=(bad,))
+    plot_fig7(results, tmp_path, mode, failed=(bad,))
     ax = seen["fig"].axes[0]
     red = [ln for ln in ax.get_lines() if ln.get_color() == "r"]
     line = next(ln for ln in red if ln.get_linestyle() == "-")

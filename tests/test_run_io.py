@@ -7,7 +7,7 @@ import pytest
 import xarray as xr
 from typer.testing import CliRunner
 
-from snowjax import rollout
+from snowjax import engine
 from snowjax.cli import app, quick_spec
 from snowjax.io import read_dataset, result_to_dataset, spec_from_dataset, write_dataset
 from snowjax.rollout import steady_state
@@ -100,15 +100,15 @@ def test_cli_bad_input(args, needle, tmp_path):
 
 def test_interrupt_keeps_what_was_done(monkeypatch, tmp_path):
     calls = {"n": 0}
-    original = rollout.Runner.run_chunk
+    original = engine.BatchEngine.run_chunk
 
-    def flaky(self, n_steps=None):
+    def flaky(self, *args, **kwargs):
         calls["n"] += 1
         if calls["n"] > 3:
             raise KeyboardInterrupt
-        return original(self, n_steps)
+        return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(rollout.Runner, "run_chunk", flaky)
+    monkeypatch.setattr(engine.BatchEngine, "run_chunk", flaky)
     spec = dataclasses.replace(quick_spec(RunSpec()), **TINY)
     result = run(spec, progress=False)
     assert result.status == "interrupted"

@@ -15,7 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 import snowjax.sweep as sweep_mod
+from snowjax.engine import stack
 from snowjax.params import Config
+from snowjax.rollout import Member, Protocol, rollout
 from snowjax.run import RunSpec
 from snowjax.setup import Column, Start
 from snowjax.state import describe_error
@@ -40,6 +42,21 @@ def lattice_column(config: Config, seed: int = 0, rows: int = 8) -> Column:
     mobile = np.arange(radius.size) < pos.shape[0]
     system = make_system(radius, mobile, config)
     return Column(system, np.concatenate([pos, ground]), int(pos.shape[0]), 0.8, 0.0, seed)
+
+
+def queue(engine, values, **kw):
+    """Members (eta_a, eta_f, mu_g) of ``engine.spec`` through the one rollout loop."""
+    v = np.asarray(values, float).reshape(-1, 3)
+    p = engine.params(v[:, 0], v[:, 1], v[:, 2])
+    mems = [Member(dataclasses.replace(engine.spec, eta_a=a, eta_f=f, ground_friction=g),
+                   jax.tree_util.tree_map(lambda x, k=k: x[k], p), reset_clock=True)
+            for k, (a, f, g) in enumerate(v)]
+    return rollout(engine, mems, Protocol.of(engine.spec), **kw)
+
+
+def series(r):
+    """[chunks, 5] observables of a RunResult."""
+    return np.stack([r.kinetic_energy, r.mean_velocity, r.max_velocity, r.bonds, r.contacts], 1)
 
 
 CFG = Config(length=0.96, height=0.6, dtype="float64", dt=1e-4)
@@ -69,12 +86,16 @@ def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
     assert int(states.step[2]) < 100 and int(states.step[0]) == 100
     assert int(np.asarray(states.rebuilds)[:2].max()) >= 1  # rebuilds happened in the batch
     # a full batch run names the failure and its time, the last good step's (frozen) time
-    res = sweep_mod.run_batch(engine, params, 3)
-    assert not any(r["status"].startswith("failed") for r in res[:2])
-    t_fail = (res[2]["steps"] + 1) * CFG.dt  # the step after the frozen state
-    assert res[2]["steps"] == int(states.step[2]), res[2]["status"]
-    assert res[2]["error_code"] == int(err[2]), res[2]["status"]
-    assert res[2]["status"] == f"failed at t = {t_fail:.4g} s: {describe_error(int(err[2]))}"
+    specs = [dataclasses.replace(BASE, eta_a=a, eta_f=f, ground_friction=g)
+             for a, f, g in ((0.3, 1.0, 0.5), (3.0, 0.3, 0.3), (0.3, 1.0, 0.5))]
+    res = rollout(engine, [Member(sp, jax.tree_util.tree_map(lambda v, k=k: v[k], params),
+                                  reset_clock=True) for k, sp in enumerate(specs)],
+                  Protocol.of(BASE), slots=3, refill=False)
+    assert not any(r.status.startswith("failed") for r in res[:2])
+    t_fail = (res[2].steps + 1) * CFG.dt  # the step after the frozen state
+    assert res[2].steps == int(states.step[2]), res[2].status
+    assert res[2].error_code == int(err[2]), res[2].status
+    assert res[2].status == f"failed at t = {t_fail:.4g} s: {describe_error(int(err[2]))}"
 
     # the same members alone, with the plain simulator (its own lax.cond rebuilds). The batch
     # sums forces in another order (vmapped scatter-add), and the bonded packing amplifies the
@@ -107,19 +128,19 @@ def test_the_queue_shrinks_its_batch_when_slots_fall_idle_and_results_do_not_cha
     values = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
     # shrink_after=0: shrink as soon as a slot is idle (default: once the idle slots have cost
     # one compilation's wall time); a huge value never shrinks
-    queued = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2, shrink_after=0.0)
-    assert [r["batch_size"] for r in queued] == [2, 2, 1]
-    kept = sweep_mod.run_queue(BatchEngine(column, base), values, slots=2, shrink_after=1e9)
-    assert [r["batch_size"] for r in kept] == [2, 2, 2]
-    np.testing.assert_allclose(kept[2]["series"], queued[2]["series"], rtol=1e-7, atol=1e-9)
-    assert all(r["steps"] == 100 for r in queued)
+    queued = queue(BatchEngine(column, base), values, slots=2, shrink_after=0.0)
+    assert [r.batch_size for r in queued] == [2, 2, 1]
+    kept = queue(BatchEngine(column, base), values, slots=2, shrink_after=1e9)
+    assert [r.batch_size for r in kept] == [2, 2, 2]
+    np.testing.assert_allclose(series(kept[2]), series(queued[2]), rtol=1e-7, atol=1e-9)
+    assert all(r.steps == 100 for r in queued)
     for v, q in zip(values, queued, strict=True):
-        a = sweep_mod.run_queue(BatchEngine(column, base), [v], slots=1)[0]
-        np.testing.assert_allclose(q["series"], a["series"], rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(q["state"].position, a["state"].position, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(q["profiles"].velocity, a["profiles"].velocity, rtol=1e-6,
+        a = queue(BatchEngine(column, base), [v], slots=1)[0]
+        np.testing.assert_allclose(series(q), series(a), rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(q.state.position, a.state.position, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(q.profiles.velocity, a.profiles.velocity, rtol=1e-6,
                                    atol=1e-8)
-    assert abs(queued[0]["final"][3] - queued[1]["final"][3]) > 1.0  # the members differ
+    assert abs(queued[0].bonds[-1] - queued[1].bonds[-1]) > 1.0  # the members differ
 
 
 def _cli(tmp_path, monkeypatch, *extra):
@@ -136,10 +157,10 @@ def _cli(tmp_path, monkeypatch, *extra):
 def test_sweep_command_writes_the_dataset_and_resumes_without_redoing(tmp_path, monkeypatch):
     from snowjax.io import read_dataset
 
-    calls = []  # members given to the work queue per call
-    real = sweep_mod.run_queue
-    monkeypatch.setattr(sweep_mod, "run_queue",
-                        lambda *a, **k: calls.append(len(a[1])) or real(*a, **k))
+    calls = []  # members given to the rollout per call
+    real = sweep_mod.run_members
+    monkeypatch.setattr(sweep_mod, "run_members",
+                        lambda *a, **k: calls.append(len(a[2])) or real(*a, **k))
     res = _cli(tmp_path, monkeypatch, "--max-batches", "1")  # "interrupted" after one batch
     assert res.exit_code == 0, res.output
     assert "2/4 members done" in res.output
@@ -184,17 +205,18 @@ TWO_DEVICES = textwrap.dedent("""
     sw = SweepSpec((0.3, 3.0), (1.0,), (0.3,), base=base, batch_size=2)
     two = run_sweep(sw, column=col)
     one = run_sweep(sw, column=col, devices=jax.devices()[:1])
-    from snowjax.sweep import BatchEngine, run_queue
+    from snowjax.engine import BatchEngine
+    from tests.test_sweep import queue, series
     short = dataclasses.replace(base, t_min=0.005, t_max=0.005, record_interval=0.0025,
                                 record_duration=0.005)
     vals = [[0.3, 1.0, 0.5], [3.0, 0.3, 0.5], [1.0, 1.0, 0.3]]
-    q2 = run_queue(BatchEngine(col, short), vals, slots=2, shrink_after=0.0)  # the third: alone
-    q1 = run_queue(BatchEngine(col, short, devices=jax.devices()[:1]), vals, slots=2,
-                   shrink_after=0.0)
+    q2 = queue(BatchEngine(col, short), vals, slots=2, shrink_after=0.0)  # the third: alone
+    q1 = queue(BatchEngine(col, short, devices=jax.devices()[:1]), vals, slots=2,
+               shrink_after=0.0)
     print(json.dumps({"devices": len(jax.devices()),
-                      "q2": [r["final"].tolist() for r in q2],
-                      "q1": [r["final"].tolist() for r in q1],
-                      "q2_sizes": [r["batch_size"] for r in q2],
+                      "q2": [series(r)[-1].tolist() for r in q2],
+                      "q1": [series(r)[-1].tolist() for r in q1],
+                      "q2_sizes": [r.batch_size for r in q2],
                       "two": two["final_mean_velocity"].values.ravel().tolist(),
                       "one": one["final_mean_velocity"].values.ravel().tolist(),
                       "bonds2": two["final_bond_count"].values.ravel().tolist(),
@@ -240,23 +262,18 @@ def test_points_run_only_the_listed_members_and_warm_starts_come_from_the_neares
     sw = SweepSpec.from_points([(0.3, 1.0, 0.3), (3.0, 1.0, 0.5), (3.0, 0.3, 0.5)], base=base,
                                batch_size=1)
     assert sw.shape == (2, 2, 2) and len(sw.members()) == 3
-    starts = []
-    if queue:  # the start each member took its slot with (None: the common start)
-        real_q = sweep_mod.run_queue
+    starts = []  # the start each member took its slot with (None: the common start)
+    real = sweep_mod.run_members
 
-        def spy(engine, values, starts=None, **k):
-            def record(i):
-                s = starts(i)
-                recorded.append(None if s is None else sweep_mod._stack([s]))
-                return s
-            return real_q(engine, values, starts=record, **k)
+    def spy(engine, sw, members, refill=True, starts=None, **k):
+        def record(i):
+            s = starts(i)
+            recorded.append(None if s is None else stack([s]))
+            return s
+        return real(engine, sw, members, refill=refill, starts=record, **k)
 
-        recorded = starts
-        monkeypatch.setattr(sweep_mod, "run_queue", spy)
-    else:
-        real = sweep_mod.run_batch
-        monkeypatch.setattr(sweep_mod, "run_batch",
-                            lambda *a, **k: starts.append(k.get("start")) or real(*a, **k))
+    recorded = starts
+    monkeypatch.setattr(sweep_mod, "run_members", spy)
     ds = sweep_mod.run_sweep(sw, column=column, warm_start=True, queue=queue)
     assert ds.attrs["batching"] == ("queue" if queue else "fixed")
     st = ds["status"].sel(mu_g=0.5).values

@@ -1,0 +1,136 @@
+"""The reproduction's catalogue: its modes (full, quick) and jobs, with the paper's values.
+
+``jobs(mode)`` lists every job of ``snowjax reproduce`` in run order: scenarios 1-7, the Fig 7a
+ground-friction study, the Fig 7b decays and the Fig 10 transition. ``docs/REPRODUCE.md``
+describes each study and what was found.
+
+Example::
+
+    [j.key for j in jobs(QUICK)][:2]  # ['scenario_1', 'scenario_2']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+from .params import Config
+from .scenarios import SCENARIOS
+from .setup import Start
+from .spec import RunSpec
+
+__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "PAPER_BONDS", "SETUP_FLOW_HEIGHT"]
+
+# What the paper's text says beyond PaperReport: bonds (qualitative) and heights [m].
+PAPER_BONDS = {
+    1: "none", 2: "many", 3: "many (permanent in the upper layer)", 4: "few",
+    5: "intact slab above an unbonded 0.6 m layer", 6: "few (granules)", 7: "all bonded",
+}
+PAPER_LAYER_HEIGHT = {3: 1.0, 5: 0.6}  # m: "between 0 and 1 m", "a layer of about 60 cm"
+PAPER_FLOW_HEIGHT = {3: 3.0}  # m: "the portion between 1 and 3 m"
+# Set-up estimate: H = 2.5 m packed at 0.85 dilates to the "typical" 0.8 during the flow.
+SETUP_FLOW_HEIGHT = 2.5 * 0.85 / 0.8
+
+@dataclasses.dataclass(frozen=True)
+class Mode:
+    """Sizes and durations of one reproduction (times in s)."""
+
+    name: str
+    config: Config
+    t_min: float
+    t_max: float
+    record_duration: float
+    steady_window: float
+    fig7_mu_g: tuple[float, ...]
+    decay_v_ini: tuple[float, ...]
+    decay_duration: float
+    ramp_duration: float
+    hold_duration: float
+    profile_window: float
+    record_interval: float = 0.1
+
+
+FULL = Mode(
+    name="full", config=Config(), t_min=10.0, t_max=150.0, record_duration=10.0,
+    steady_window=10.0, fig7_mu_g=(0.0, 0.05, 0.08, 0.1, 0.2, 0.3, 0.4, 0.5),
+    decay_v_ini=(3.0, 5.0, 10.0, 20.0), decay_duration=40.0, ramp_duration=20.0,
+    hold_duration=20.0, profile_window=1.0,
+)
+
+QUICK = Mode(
+    name="quick", config=Config(length=0.96, height=2.5), t_min=2.5, t_max=2.5,
+    record_duration=0.5, steady_window=0.5, fig7_mu_g=(0.05, 0.2, 0.5),
+    decay_v_ini=(3.0, 5.0, 10.0, 20.0), decay_duration=2.5, ramp_duration=1.5,
+    hold_duration=0.5, profile_window=0.5,
+)
+
+
+class Job(NamedTuple):
+    key: str  # file stem in DIR
+    study: str  # "scenario" | "fig7a" | "fig7b" | "fig10"
+    spec: RunSpec
+    paper: dict  # the paper's values: shape, slip/surface/mean_velocity, bond_fraction, ...
+    depends: str | None = None  # key of the job whose final state starts this one
+    extra: dict = {}  # study settings that define the job besides the spec (JSON-able)
+
+
+def _spec(mode: Mode, name: str, eta_a, eta_f, mu_g, start: Start, fixed: float | None = None):
+    times = dict(t_min=mode.t_min, t_max=mode.t_max, record_duration=mode.record_duration,
+                 steady_window=mode.steady_window)
+    if fixed is not None:  # a fixed duration, recording after it
+        times.update(t_min=fixed, t_max=fixed)
+    return RunSpec(eta_a=eta_a, eta_f=eta_f, ground_friction=mu_g, start=start,
+                   config=mode.config, record_interval=mode.record_interval, name=name, **times)
+
+
+def jobs(mode: Mode) -> list[Job]:
+    """Every job of the reproduction in run order (scenario 1 before the transition)."""
+    out = []
+    for n, sc in SCENARIOS.items():
+        rep = sc.paper
+        out.append(Job(
+            f"scenario_{n}", "scenario",
+            _spec(mode, f"scenario {n}", sc.eta_a, sc.eta_f, sc.ground_friction, sc.start),
+            dict(shape=rep.shape, slip_velocity=rep.slip_velocity,
+                 surface_velocity=rep.surface_velocity, bond_fraction=PAPER_BONDS[n],
+                 flow_height=PAPER_FLOW_HEIGHT.get(n),
+                 layer_height=PAPER_LAYER_HEIGHT.get(n), note=rep.note)))
+    eta_a, eta_f = 10.0, 0.1
+    for v_ini in (0.0, 1.0):
+        for mu in mode.fig7_mu_g:
+            if v_ini == 0.0:
+                paper = (dict(mean_velocity=20.0, note="moves below mu_g ~ 0.09, then ~20 m/s")
+                         if mu < 0.09 else dict(mean_velocity=0.0, shape="stopped",
+                                                note="does not start for mu_g >= 0.09"))
+            else:
+                if mu > 0.4:
+                    paper = dict(mean_velocity=0.0, shape="stopped", note="stops above mu_g 0.4")
+                elif mu < 0.01:
+                    paper = dict(mean_velocity=20.0, note="as without V_ini below mu_g 0.01")
+                else:
+                    paper = dict(note="slow plug window 0.01 <= mu_g <= 0.4 (values not in text)")
+            out.append(Job(
+                f"fig7a_v{v_ini:g}_mug{mu:.2f}", "fig7a",
+                _spec(mode, f"fig7a V_ini={v_ini:g} mu_g={mu:.2f}", eta_a, eta_f, mu,
+                      Start(v_ini=v_ini)), paper))
+    for v_ini in mode.decay_v_ini:
+        out.append(Job(
+            f"fig7b_v{v_ini:g}", "fig7b",
+            _spec(mode, f"fig7b V_ini={v_ini:g} mu_g=0.35", eta_a, eta_f, 0.35, Start(v_ini=v_ini),
+                  fixed=mode.decay_duration),
+            dict(mean_velocity=2.0, shape="plug", note="decays to ~2 m/s (Fig 7b)")))
+    s7 = SCENARIOS[7]
+    ramp = mode.ramp_duration
+    out.append(Job(
+        "fig10_transition", "fig10",
+        _spec(mode, "fig10 transition (scenario 1 -> 7)", s7.eta_a, s7.eta_f,
+              s7.ground_friction, Start(), fixed=ramp + mode.hold_duration),
+        dict(shape="plug", slip_velocity=2.0, surface_velocity=2.0, mean_velocity=2.0,
+             bond_fraction=PAPER_BONDS[7],
+             note="ends at scenario 7's parameters: plug ~2 m/s (paper compares Fig 10b with "
+                  "the field data; its DEM curves are not given in the text)"),
+        depends="scenario_1",
+        extra=dict(ramp_duration=ramp, hold_duration=mode.hold_duration,
+                   profile_window=mode.profile_window, ramped=["bond_strength", "bond_force",
+                                                           "ground_friction"])))
+    return out
