@@ -1,58 +1,17 @@
-"""Misfit between a simulated velocity profile and a measured one.
+"""Misfit between a simulated velocity profile and a measured one (docs/MODEL.md §12).
 
-The simulated profile comes from the coarse-graining (bin centres y_sim [M] m, mean velocity and
-its spread [M] m/s) together with the simulated flow height h_sim [] m. The measured profile is a
-:class:`inversion.profiles.VelocityProfile` (heights y_k [K] m, u_k and s_k [K] m/s).
-
-The misfit is a weighted least-squares mean over the measured points of the dense layer::
-
-    chi2 = (1/K') sum_k  c_k r_k^2 + (1 - c_k) P,      r_k^2 = (u_sim(y_k) - u_k)^2 / sigma_k^2,
-    sigma_k^2 = s_k^2 + s_sim(y_k)^2 + floor^2,
-
-with K' the number of measured points with y_k <= H_dense (the measured profile's dense-layer
-height: the ``dense_height_m`` argument, else the profile's ``dense_height_m`` metadata), c_k the
-coverage (1 where the simulated column has material at y_k, see below) and P the missing-material
-penalty. u_sim(y_k) and s_sim(y_k) are linear interpolations (``jnp.interp``) of the simulated
-arrays; they are differentiable with respect to the simulated velocity, spread, heights and (in
-"normalised" mode, or with a coverage ramp) the flow height.
-
-Choices (documented here, asserted by tests/test_misfit.py):
-
-* ``floor_m_s`` (default 0.5 m/s, must be > 0): a minimal combined uncertainty, so that a
-  shear-free plug (spread near 0, simulated and measured) cannot make chi2 blow up, and so that
-  sigma_k never vanishes (no division by zero, finite gradients). It is an assumption of this
-  project, of the order of the smallest spread of the reconstructed defaults; it is not from the
-  paper.
-* Simulated bins above the flow height, or with a non-finite value (empty coarse-graining bins
-  where u = j / rho is 0/0), carry no material: the simulated profile is held constant above its
-  last bin with material (and below its first one), as ``jnp.interp`` already holds it constant
-  beyond its ends. Non-finite inputs never reach the arithmetic, so they do not poison
-  gradients.
-* ``height_mode="absolute"`` (default): compare at the same height above ground. A measured point
-  above the simulated flow height has no simulated material; it contributes the fixed penalty
-  ``missing_penalty`` P (default 9.0, the weight of a 3-sigma miss) instead of its residual, and
-  still counts in K', so a too-thin simulated flow is penalised rather than rewarded. The switch
-  is a step (c_k = 1 if y_k <= h_sim else 0) unless ``coverage_ramp_m`` > 0, in which case
-  c_k = clip(0.5 + (h_sim - y_k) / coverage_ramp_m, 0, 1) varies linearly over a band of that
-  width centred at y_k, which makes chi2 continuous and differentiable in h_sim.
-* ``height_mode="normalised"``: compare on y / H, the measured heights scaled by H_dense and the
-  simulated heights by h_sim; every measured point of the dense layer then has simulated material
-  (c_k = 1) and the penalty is never used. This compares shapes and velocity ranges and ignores a
-  mismatch of flow heights.
-* A non-finite or non-positive simulated flow height (the coarse-graining found no flow body)
-  means no material anywhere: c_k = 0 and chi2 = P in either mode, with finite gradients.
+``chi2 = (1/K') sum_k [c_k (u_sim(y_k) - u_k)^2 / sigma_k^2 + (1 - c_k) P]`` over the K'
+measured points at or below the dense-layer height, with ``sigma_k^2 = s_k^2 + s_sim(y_k)^2
++ floor^2`` [m2 s-2], c_k the coverage (1 where the simulated column has material at y_k) and
+P the missing-material penalty. Heights in m, velocities in m/s. Differentiable with respect
+to every leaf of :class:`SimulatedProfile`. The choices (floor, penalty, height modes, empty
+bins) are listed, and asserted by tests/test_misfit.py, in docs/MODEL.md §12.
 
 Example::
 
-    from inversion.misfit import SimulatedProfile, make_misfit
-    from inversion.profiles import load_default
-
-    misfit = make_misfit(load_default("front"))  # closes over the data; compiled on first call
-    chi2 = misfit(SimulatedProfile(y, u, s, h))  # y, u, s: [M]; h: []
+    misfit = make_misfit(load_default("front"))  # inversion.profiles; compiled on first call
+    chi2 = misfit(SimulatedProfile(p.y, p.velocity_x, p.velocity_x_std, p.flow_height))
     dchi2_du = jax.grad(misfit)(SimulatedProfile(y, u, s, h)).velocity  # [M]
-
-    # from the coarse-graining: SimulatedProfile(p.y, p.velocity_x, p.velocity_x_std,
-    #                                           p.flow_height)
 """
 
 from __future__ import annotations
@@ -211,7 +170,7 @@ def misfit_terms(
     coverage_ramp_m: float = 0.0,
     dense_height_m: float | None = None,
 ) -> MisfitTerms:
-    """The misfit and its per-point terms (see the module docstring for the formula and choices).
+    """The misfit and its per-point terms (the formula and choices: docs/MODEL.md §12).
 
     Args:
       sim: the simulated profile; its arrays may be traced (jit/grad/vmap over them).

@@ -1,128 +1,16 @@
-"""Coarse-graining of DEM snapshots into continuum fields and depth profiles.
+"""Coarse-graining of DEM snapshots into continuum fields and depth profiles (paper Eq 2).
 
-The paper's averaging (Weinhart et al. 2012 style, MODEL.md "Coarse-graining"): a 2D Lucy
-kernel of width ``h = 1.2 r_bar`` is evaluated at the points of a grid with spacing ``2 r_bar``
-in x and y; the fields are averaged over x and over the recorded frames to give profiles in y,
-with the standard deviation over the (x, t) samples as the error bar.
+A 2D Lucy kernel of width ``h`` [m] is evaluated on a grid periodic in x (period ``L`` [m]);
+the fields are averaged over x and over the frames to give profiles in y, with the standard
+deviation over the (x, t) samples as the error bar. SI units, per metre of depth; stresses
+compression positive, ``stress[..., a, b] = sigma_ab``. The equations: docs/MODEL.md §10; the
+modes, accuracy and conservation properties: docs/NOTES.md §1; timings: docs/PERFORMANCE.md.
 
-Geometry and units
-------------------
-A strip periodic in x with period ``L`` [m], ground at y = 0, heights y >= 0. Disks are
-cylinders of unit length (1 m), so masses are kg per metre of depth and forces N per metre of
-depth. Hence:
+Example::
 
-* density ``rho = sum_i m_i W`` [kg m-3] (kg m-2 per metre of depth),
-* momentum ``j = sum_i m_i v_i W`` [kg m-2 s-1], velocity ``u = j / rho`` [m s-1],
-* volume fraction ``phi = sum_i pi r_i^2 W`` [1],
-* stresses [Pa], **compression positive**:
-  ``sigma^k_ab = sum_i m_i v'_ia v'_ib W`` with ``v' = v_i - u(grid point)`` and
-  ``sigma^c_ab = sum_c f_a b_b  int_0^1 W(p0 + s (p1 - p0)) ds`` with ``f`` the force on disk i
-  from disk j and ``b = p1 - p0`` the branch segment (see below), so a repulsive contact
-  (``f`` parallel to ``x_i - x_j``) gives a positive-definite contribution; the pressure is
-  ``P = trace(sigma) / 2``. Index convention: ``stress[..., a, b] = sigma_ab``; the contact part
-  is not symmetric point by point (tangential forces), the kinetic part is.
-* bond density ``sum_c bonded_c W(m_c)`` [m-2] and interaction density ``sum_c W(m_c)`` [m-2]
-  over active mobile-mobile pair slots, evaluated at the branch midpoint ``m_c``;
-  bond fraction = bond density / interaction density (0 where there is no interaction).
-  Contacts with the ground are left out of the bond statistics (ground disks never bond).
-
-Which particles and contacts count
-----------------------------------
-Density, momentum, volume fraction and kinetic stress use the mobile (flowing) disks only.
-A pair slot counts for the contact stress when it is ``active``, neither index is the padding
-value N, and at least one of its disks is mobile:
-
-* mobile-mobile: the segment runs from ``x_j = x_i - b`` to ``x_i`` (``b`` already minimum
-  image in x);
-* mobile-ground: the segment runs from the centre of the mobile disk to the contact point only,
-  the point at distance ``r_g`` from the ground disk's centre along the branch (MODEL.md:
-  "for ground contacts, the branch to the contact point"). The tensor uses that shortened
-  segment, ``f (outer) (b - r_g b/|b|)``, so the ground is treated as a boundary whose traction
-  enters the stress at the contact point. Works with the ground disk as i or as j.
-* ground-ground slots are ignored.
-
-Line integral along the branch: Gauss-Legendre quadrature
----------------------------------------------------------
-Each branch is replaced by ``order`` Gauss-Legendre points on [0, 1] (weights summing to 1),
-each scattered like a particle onto the grid. Two properties hold for *any* order: the kernel
-of every point integrates to 1, so the spatial integral of ``sigma^c`` equals the virial
-``sum_c f (outer) b`` exactly (tested); and no bound on the branch length is needed (stretched
-bonds are fine). The order only controls the pointwise accuracy of ``int W ds``. The integrand
-``W(|p(s) - g|)`` is a polynomial in ``s`` and ``|p(s) - g|``, but it is cut off where the line
-leaves the kernel support, where ``W ~ (1 - r/h)^3`` is only C^2, so convergence is algebraic
-rather than spectral (about n^-4). Measured against the closed form :func:`lucy_line_integral`
-for branches of length ``2 r_bar`` (``|b| = 1.67 h``, the typical contact) at random offsets
-from the grid point, the largest error relative to the kernel peak ``W(0)`` is 0.52 (order 1,
-the midpoint rule), 0.14 (2), 1.0e-2 (4), 2.1e-3 (6), 7.1e-4 (8), 1.5e-4 (12), 4.9e-5 (16),
-and 1.3e-3 at order 8 for the longest contacts (``|b| = 2.4 r_bar``). The default
-``DEFAULT_BRANCH_ORDER = 8`` keeps the pointwise error near 1e-3 of the kernel peak (RMS 5e-5),
-far below the per-frame sampling noise of the fields, at a cost linear in the order (see the
-timing below).
-
-Mass conservation, and the ``x_averaged`` mode
-----------------------------------------------
-With the paper's default ``h = 1.2 r_bar`` the kernel diameter 2h = 2.4 r_bar is close to the
-grid spacing 2 r_bar, so point samples of a 2D field on that grid do not integrate to the
-total. Measured for a disk placed at random relative to the grid, ``sum_grid m W dx dy`` ranges
-from 0 to 4.4 m (mean m, standard deviation 1.15 m); a frame of 1300 randomly placed disks is
-off by about 3 % RMS, and ordered layers (the bed) can be off systematically. It is exact only
-on average over positions uniformly distributed relative to the grid, and in the limit
-dx, dy << h. The default ``x_averaged=False`` still follows the paper; its profiles are the
-means of those point samples.
-
-``x_averaged=True`` replaces the 2D kernel by its exact x-average over the period,
-``Wbar(dy) = (1/L) int W(x, dy) dx`` (closed form, :func:`lucy_kernel_x_averaged`), so each
-row holds the exact x-average of the continuous 2D field at height y_k; the x axis of the
-fields then has length 1. What holds:
-
-* x-integration is exact: ``int rho_bar(y) dy * L = total mobile mass`` (continuous in y).
-* with point samples in y (``y_binned=False``), ``sum_k rho_bar(y_k) dy L`` equals the mass
-  only when dy << h (or on average over positions); with dy = 2 r_bar it is off per frame.
-* with ``y_binned=True`` the kernel is also averaged over each cell
-  ``[y_k - dy/2, y_k + dy/2]`` (closed-form cumulative of Wbar), which is a partition of unity:
-  ``sum_k rho_bar_k dy L = total mass`` to round-off for every frame and every dy, as long as
-  the cells cover every kernel support (particles at least h inside the grid's cell range); the
-  same holds for momentum, volume fraction and the contact-stress virial.
-
-In the x-averaged modes the velocity is the mass-weighted row average ``j_bar / rho_bar`` and
-the kinetic stress uses ``v' = v_i - u_bar(y_k)``, so it includes the x-variation of the
-velocity within a row.
-
-Validity threshold
-------------------
-A grid point is ``valid`` (velocity defined) where ``rho > density_threshold * m_bar * K0``,
-with ``m_bar`` the mean mobile-disk mass of the frame and ``K0`` the peak of the kernel in use
-(``5 / (pi h^2)`` for the 2D kernel): a point touched only by the far edge of one disk's kernel
-is not used for velocity statistics. ``density_threshold = 1e-3`` by default. Elsewhere the
-velocity is NaN. Fields other than velocity are defined everywhere (zero in empty space).
-
-Flow height
------------
-Per frame, from the x-mean volume-fraction profile ``phi_bar(y_k)``: ``phi_ref`` is the median
-of ``phi_bar`` over the rows with ``phi_bar > 0.1`` (the body of the flow, not the dilute
-saltation layer); the flow height is the highest height at which ``phi_bar`` falls through
-``phi_ref / 2``, interpolated linearly between rows. A single saltating disk of radius
-r_bar adds at most ``4 r_bar^2 / (h L) ~ 0.04`` (L = 3.2 m) to ``phi_bar`` in a row, far below
-``phi_ref / 2 ~ 0.4`` for a dense flow, so it does not move the estimate; the estimate is NaN
-for a frame with no row above 0.1. Per-frame values are returned with the mean.
-
-Timing
-------
-Full-size synthetic batch (1300 mobile + 40 ground disks, 6000 pair slots of which 3000
-active, 45 x 40 grid, 100 frames, fp64, ``profiles`` with defaults) on the 2-core CPU machine,
-measured while other jobs shared it (load 2.5 to 3): 0.4 s per call after a first call
-(compile + run) of 2 s; ``x_averaged=True``: 0.5 s; ``x_averaged=True, y_binned=True``: 1.2 s;
-``branch_order=4``: 0.35 s; ``batch_size=10``: 0.6 s (vmapping frames does not help on CPU).
-Dense evaluation (every grid point against every disk and quadrature point) is avoided: a
-kernel support touches at most ``floor(2h/dx) + 1`` columns and rows, so every disk, branch
-quadrature point and midpoint is scattered onto a small fixed stencil (2 x 2 grid points with
-the defaults).
-
-Example
--------
->>> y_grid, dx, h = default_grid(height=3.52, r_bar=0.04)   # doctest: +SKIP
->>> prof = profiles(snapshots, L=3.2, y_grid=y_grid, dx=dx, h=h)  # doctest: +SKIP
->>> prof.velocity_x, prof.velocity_x_std, prof.flow_height  # doctest: +SKIP
+    y_grid, dx, h = default_grid(height=3.52, r_bar=0.04)
+    prof = profiles(snapshots, L=3.2, y_grid=y_grid, dx=dx, h=h)
+    prof.velocity_x, prof.velocity_x_std, prof.flow_height
 """
 
 from __future__ import annotations
@@ -150,7 +38,7 @@ __all__ = [
 ]
 
 DEFAULT_BRANCH_ORDER = 8
-"""Gauss-Legendre order of the line integral along each branch (see the module docstring)."""
+"""Gauss-Legendre order of the line integral along each branch (accuracy: docs/NOTES.md §1)."""
 
 _FLOW_BODY_PHI = 0.1  # rows with x-mean volume fraction above this define the flow body
 
@@ -213,20 +101,16 @@ class Fields(NamedTuple):
 class Profiles(NamedTuple):
     """Depth profiles on the heights ``y`` [ny] m, averaged over x and over the frames.
 
-    Velocity statistics use the valid (x, t) samples only (see "Validity threshold"):
-    velocity_x, velocity_x_std, velocity_y, velocity_y_std [ny] m s-1 (mean and population
-    standard deviation over the valid samples; NaN where a row has none); n_valid [ny] int,
-    the number of valid samples; velocity_x_mass_weighted [ny] m s-1, ``sum j_x / sum rho``
-    over all samples (NaN where that density is 0).
-    All other fields are plain means over every (x, t) sample (zero where empty):
-    density [ny] kg m-3; volume_fraction [ny] 1; contact_stress, kinetic_stress,
-    stress [ny, 2, 2] Pa; pressure, contact_pressure, kinetic_pressure [ny] Pa;
-    bond_density, interaction_density [ny] m-2; bond_fraction [ny] 1, the ratio of the mean
-    bond density to the mean interaction density (0 where there is none).
-    flow_height [] m, the mean over frames of flow_height_per_frame [T] m (NaN-free frames
-    only; see "Flow height").
-    In the x-averaged modes each frame gives one sample per row, so the standard deviations
-    are over the frames only.
+    Velocity over the valid (x, t) samples only: velocity_x, velocity_x_std, velocity_y,
+    velocity_y_std [ny] m s-1 (mean and population std; NaN where a row has none; in the
+    x-averaged modes the std is over the frames only); n_valid [ny] int;
+    velocity_x_mass_weighted [ny] m s-1, ``sum j_x / sum rho`` (NaN where that is 0).
+    Plain means over every sample (zero where empty): density [ny] kg m-3; volume_fraction
+    [ny] 1; contact_stress, kinetic_stress, stress [ny, 2, 2] Pa; pressure, contact_pressure,
+    kinetic_pressure [ny] Pa; bond_density, interaction_density [ny] m-2; bond_fraction [ny]
+    1, mean bond density over mean interaction density (0 where there is none).
+    flow_height [] m, the mean of flow_height_per_frame [T] m over its finite frames
+    (docs/MODEL.md §10).
     """
 
     y: Any
@@ -697,7 +581,7 @@ def fields(
     x_averaged: use the exact x-average of the kernel (fields [ny, 1]); y_binned: also average
     over each y cell (exact discrete conservation; needs x_averaged). branch_order:
     Gauss-Legendre points per branch. density_threshold: relative density below which the
-    velocity is NaN (see the module docstring). Returns :class:`Fields` [ny, nx, ...].
+    velocity is NaN (docs/MODEL.md §10). Returns :class:`Fields` [ny, nx, ...].
     """
     spec = _make_spec(L, y_grid, dx, h, x_averaged, y_binned, branch_order, density_threshold)
     return _fields_jit(snapshot, spec=spec)
@@ -731,7 +615,7 @@ def fields_series(
 
 
 def _flow_height(phi_bar, y):
-    """Per-frame flow height from an x-mean volume-fraction profile phi_bar [ny] (see docs)."""
+    """Per-frame flow height from an x-mean volume-fraction profile phi_bar [ny] (MODEL.md §10)."""
     body = phi_bar > _FLOW_BODY_PHI
     phi_ref = jnp.nanmedian(jnp.where(body, phi_bar, jnp.nan))
     half = 0.5 * phi_ref

@@ -8,8 +8,8 @@ to j at the contact point is
     v_rel = (v_i - v_j) - (a_i omega_i + a_j omega_j) t,   v_n = v_rel . n,  v_t = v_rel . t.
 
 The force on i is F = F_n n + F_s t (and -F on j); the torques are -a_i F_s on i and -a_j F_s
-on j, plus the bond moment M_b on i and -M_b on j. This conserves linear momentum exactly and
-angular momentum exactly (the lever arms add up to d).
+on j, plus the bond moment M_b on i and -M_b on j: linear and angular momentum are conserved
+exactly (the lever arms add up to d). The laws and their assembly: docs/MODEL.md §3-4.
 """
 
 from __future__ import annotations

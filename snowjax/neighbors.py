@@ -1,25 +1,13 @@
 """When to rebuild the contact table, and history remapping between pair lists.
 
-The contact table (:mod:`snowjax.table`) lists the pairs with d < r_i + r_j + skin at its
-build. An absolute criterion (rebuild when any disk moved more than half the skin, as jax-md
-does) would rebuild every few steps in an avalanche, whose whole column translates at up to
-~30 m/s while neighbours hardly move relative to each other. snowjax rebuilds on a *relative*
-criterion, exact for pair detection:
-
-* At a build, disks are binned into horizontal bands of height >= 2 r_max + skin; each step the
-  displacement since the build, Delta_i, is split into the mean x-displacement of its band D_b
-  and a residual r_i.
-* A pair that was not listed had d_0 > r_i + r_j + skin; it can touch only if
-  |Delta_i - Delta_j| > skin. For disks in the same or adjacent bands |Delta_i - Delta_j| <=
-  2 max|r| + max_adjacent |D_b - D_b'|; disks two or more bands apart must also close a
-  vertical gap >= skin, which only the residuals can do. So no contact is missed while
-  ``criterion = 2 max|r| + max_adjacent |D_b - D_b'| < skin``.
-
-The rebuild is forced when ``criterion >= (1 - rebuild_safety) * skin``; exceeding the skin is
-flagged (:class:`snowjax.state.ErrorCode` STALE_NEIGHBORS) and the run retries from its last good
-state. :func:`remap_history` carries history between any two pair lists by pair identity (a
-stored file's pair slots onto a new table); contacts or bonds that fall out are flagged, never
-dropped silently.
+:func:`displacement_criterion` [m] is relative: each disk's displacement since the last build
+is split into its height band's mean x-displacement and a residual, so a column that
+translates as a whole (up to ~30 m/s in an avalanche) does not rebuild. No contact is missed
+while the criterion is below the skin; the step rebuilds at ``(1 - rebuild_safety) * skin``
+and flags a full skin (``ErrorCode.STALE_NEIGHBORS``). :func:`remap_history` carries history
+between any two pair lists by pair identity (e.g. a stored file's pair slots onto a new
+table); contacts or bonds that fall out are flagged, never dropped silently. The criterion
+and why it is safe: docs/MODEL.md §8.
 """
 
 from __future__ import annotations
@@ -68,7 +56,12 @@ def remap_history(old_pairs, old_history: ContactHistory, new_pairs, n_total: in
 
 
 def displacement_criterion(displacement, band, mobile, n_bands: int):
-    """The relative-displacement criterion (see module docstring) [m]."""
+    """The relative-displacement criterion [m] (docs/MODEL.md §8).
+
+    Args:
+      displacement: [N, 2] m since the last build; band: [N] int32 height band at the build;
+      mobile: [N] bool; n_bands: number of bands (static).
+    """
     dx = jnp.where(mobile, displacement[:, 0], 0.0)
     w = mobile.astype(displacement.dtype)
     total = jax.ops.segment_sum(dx, band, n_bands)

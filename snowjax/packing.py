@@ -1,52 +1,13 @@
 """Dense initial column of flowing disks over a fixed ground row (PFC-style grow and relax).
 
-A random sequential placement cannot reach a 2D area fraction of 0.85, so, as PFC-style codes
-do, the disks are placed at random with shrunken radii, grown to full size, and relaxed.
-
-Geometry (SI units): x is periodic with period ``length``; the ground is ``G = length / (2 r_g)``
-fixed, touching disks of radius ``r_g`` with centres at ``y = 0``, ``x = (k + 1/2) 2 r_g``.
-During packing a flat soft ceiling stands at ``y_top = height + (pi / 4) r_g`` (see
-``_ceiling``): the space between the ground row's surface and the ceiling then has area exactly
-``length * height``, and the volume fraction is the share of that space covered by flowing disks.
-The ceiling is not part of the result: the flow starts with a free surface.
-
-Steps of ``pack_column``:
-
-1. Radii ``~ U[r_min, r_max]`` from ``numpy.random.default_rng(seed)``; without ``n_particles``
-   they are drawn until their total area is closest to ``volume_fraction * length * height``.
-2. Centres uniform in ``x in [0, length)``, ``y in [r_g + r_max, y_top - r_max]``.
-3. Quenched growth: radii scaled by ``s = 0.5, 0.7, 0.85, 0.96`` in turn, each stage relaxed by
-   FIRE (``jax_md.minimize.fire_descent``) on the purely repulsive harmonic energy
-
-       U = k/2 [ sum_(i<j) max(0, s r_i + s r_j - d_ij)^2        (flowing-flowing)
-               + sum_(i,g) max(0, s r_i + r_g - d_ig)^2           (flowing-ground; ground fixed)
-               + sum_i     max(0, y_i + s r_i - y_top)^2 ]        (soft ceiling)
-
-   with the minimum image in x and free y.
-4. Anneal (Lubachevsky-Stillinger-like): soft-disk dynamics (velocity Verlet, isokinetic
-   thermostat) while ``s`` grows linearly from 0.96 to 1 and the temperature falls.  A plain
-   grow-and-minimise quench jams near 0.84: at 0.85 it leaves a max overlap of 6.2 % of r_min
-   (full size, seed 0); the anneal lets the disks find a denser arrangement (3.3 %).
-5. FIRE quench of ``U`` at full size.
-6. Polish: FIRE on ``sum delta^4`` instead of ``sum delta^2``.  The harmonic minimum loads force
-   chains unevenly, the largest overlaps sitting in the first layer over the ground row; the
-   quartic penalty weighs them most and halves the maximum (3.3 -> 1.7 %; it is kept only if
-   it lowers the maximum).
-
-The work runs in float64 (``jax.enable_x64``) in units of the mean diameter ``r_min + r_max``;
-neighbour pairs come from a jax-md ``OrderedSparse`` neighbour list (cell list), reallocated
-outside ``jit`` when it overflows.  The result is a pure function of the arguments: the same
-seed gives identical arrays on a given machine.  Overlaps are not faked away: whatever the
-relaxation leaves is reported in ``max_overlap`` and the simulator relaxes it dynamically.
-
-Full size (3.2 m x 2.5 m, phi = 0.85), measured on a 2-core x86 CPU with jax 0.10.1: seed 0
-gives N = 1329, achieved phi 0.8493 and a max overlap of 1.68 % of r_min (seeds 1-3: 1.67,
-1.93, 1.87 %) in 22-25 s of CPU time including compilation (growth 2 s, anneal 13.5 s,
-quench 1 s, polish 3.5 s, set-up and neighbour lists the rest; importing jax is not counted):
-about 25 s wall on idle cores, 45-100 s wall measured while the two cores were shared with
-other jobs (load average ~8).  A 0.8 m x 0.6 m column (79 disks) takes ~8 s of CPU, but its
-overlaps are larger (4-6 % of r_min): its loose boundary layers (bumpy ground, flat ceiling) are
-a larger share of it, so its bulk is squeezed harder.
+Disks are placed at random with shrunken radii, grown to full size under a soft ceiling and
+relaxed (FIRE quenches, an anneal, a quartic polish); see :func:`pack_column`. SI units; x is
+periodic with period ``length``; the ground is ``length / (2 r_g)`` touching disks of radius
+r_g with centres at y = 0. The ceiling stands at ``y_top = height + (pi/4) r_g``, so the space
+between the ground row's surface and the ceiling has area ``length * height``; it is removed
+before the flow, which starts with a free surface. The same seed gives the same arrays on a
+given machine. The protocol: docs/MODEL.md §9 and docs/NOTES.md §2; timings:
+docs/PERFORMANCE.md ("Packing").
 """
 
 from __future__ import annotations
@@ -72,12 +33,10 @@ class PackedColumn(NamedTuple):
       radii: [n] m, flowing-disk radii, each in [r_min, r_max].
       ground_positions: [g, 2] m, ground-disk centres (y = 0, x = (k + 1/2) 2 r_g).
       ground_radii: [g] m, all equal to ground_radius.
-      achieved_volume_fraction: area covered by the flowing disks (their union, less what lies
-        inside ground disks) below the packing ceiling y_top = height + (pi / 4) r_g, divided
-        by length * height, the area of the space between the ground row's surface and that
-        ceiling [-].
-      max_overlap: largest overlap r_i + r_j - d_ij over flowing-flowing and flowing-ground
-        pairs, as a fraction of r_min [-] (penetration of the dropped ceiling not counted).
+      achieved_volume_fraction: area covered by the flowing disks between the ground row's
+        surface and the ceiling, over length * height [-] (docs/NOTES.md §2).
+      max_overlap: largest overlap r_i + r_j - d_ij of flowing-flowing and flowing-ground
+        pairs, as a fraction of r_min [-] (the dropped ceiling not counted).
     """
 
     positions: jax.Array
@@ -277,7 +236,7 @@ def _machinery(n: int, n_ground: int, length: float, y_top: float, r_cut: float,
         return jnp.where(valid, jnp.maximum(rad[ic] + rad[jc] - dist, 0.0), 0.0), rad
 
     def energy(r, neighbor, radii, scale, d0, power):
-        """U = k / (p d0^(p-2)) sum delta^p: p = 2 is the harmonic energy of the module doc."""
+        """U = k / (p d0^(p-2)) sum delta^p: p = 2 is the harmonic energy (docs/NOTES.md §2)."""
         ov, rad = pair_overlaps(r, neighbor, radii, scale)
         wall = jnp.where(mobile, jnp.maximum(r[:, 1] + rad - y_top, 0.0), 0.0)
         total = jnp.sum(ov**power) + jnp.sum(wall**power)
@@ -395,30 +354,17 @@ def pack_column(
     """Pack flowing disks into a periodic column above a row of fixed ground disks.
 
     Args:
-      n_particles: number of flowing disks; None: as many as make their total area closest
-        to ``volume_fraction * length * height`` (about 1330 for the defaults).
-      length: period in x [m]; an integer multiple of ``2 * ground_radius``.
-      height: column height [m]: the space between the ground row's surface and the packing
-        ceiling (at ``height + (pi/4) ground_radius`` above the ground-disk centres, i.e.
-        ``height - 0.21 ground_radius`` above the ground-disk tops) has area length * height.
-      r_min, r_max: flowing radii are uniform in [r_min, r_max] [m].
-      volume_fraction: target area fraction of the column, in (0, 0.9] [-]; with
-        ``n_particles`` given it is only validated (the disks' area sets the fraction).
-      ground_radius: radius of the ground disks, r_g [m].
-      seed: seed of ``numpy.random.default_rng`` (radii, centres, anneal velocities).
-      dtype: dtype of the returned arrays (the packing itself runs in float64).
-      anneal_steps: soft-disk dynamics steps of the anneal, rounded up to a multiple of 5000
-        (0 skips it: a plain quench; larger overlaps).
+      n_particles: flowing disks; None: as many as make their total area closest to
+        ``volume_fraction * length * height`` (1329 for the defaults and seed 0).
+      length: period in x [m], a whole multiple of ``2 * ground_radius``. height: H [m], the
+        area of the column is length * H (ceiling at H + (pi/4) r_g above the ground centres).
+      r_min, r_max: radii uniform in [r_min, r_max] [m]. ground_radius: r_g [m].
+      volume_fraction: target area fraction in (0, 0.9] [-]; only checked if n_particles given.
+      seed: ``numpy.random.default_rng`` seed. dtype: of the result (the packing runs in fp64).
+      anneal_steps: anneal steps, rounded up to a multiple of 5000 (0: plain quench).
 
-    Returns:
-      A ``PackedColumn``; see its docstring for what the two diagnostics measure.
-      Overlaps are not faked away: whatever the relaxation leaves is reported in
-      ``max_overlap``, and the simulator relaxes it dynamically.
-
-    Raises:
-      ValueError: a parameter out of range (the message names it, the value and the range).
-
-    Example:
+    Returns a :class:`PackedColumn` (overlaps are reported, not removed); a parameter out of
+    range raises ValueError naming it, its value and the range. Example:
       >>> col = pack_column(length=0.8, height=0.6, seed=0)  # doctest: +SKIP
       >>> col.positions.shape, col.achieved_volume_fraction, col.max_overlap  # doctest: +SKIP
       ((79, 2), 0.845..., 0.047...)

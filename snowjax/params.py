@@ -1,24 +1,17 @@
-"""Parameters of the model, split into differentiable leaves and static configuration.
+"""Parameters of the model: differentiable leaves and static configuration.
 
-``Params`` holds every number that may be differentiated, batched with ``vmap`` or changed in
-time by a schedule (stiffness, strength, friction, damping, slope). It is a PyTree
-(``NamedTuple``) of scalars. ``Config`` holds everything that fixes array shapes or compiled
-code (particle count, neighbour capacity, time step, dtype, damping mode): it is a frozen,
-hashable dataclass, passed as a static argument; changing it recompiles.
+``Params`` is a PyTree (``NamedTuple``) of scalars: every number that may be differentiated,
+batched with ``vmap`` or changed in time by a schedule (anything with ``.at(t)``, such as
+:class:`LinearRamp`). ``Config`` is a frozen, hashable dataclass passed as a static argument:
+it fixes array shapes and compiled code, and changing it recompiles. SI units; 2D disks are
+1 m long, so forces are per metre of depth. Defaults are the paper's Table 1. The eta numbers
+map to (F_a, sigma_b) through <sigma> from the set-up (:func:`reference_stress`, stored in
+every result): docs/MODEL.md §5.
 
-All quantities are SI. 2D disks are cylinders of unit length (1 m), so forces are per metre of
-depth. Defaults are the paper's Table 1 (Ligneau, Sovilla & Gaume) and MODEL.md.
+Example::
 
-The aggregation and fragmentation numbers (paper Eqs 3 and 4) map to the bond formation force
-F_a and the bond tensile strength sigma_b through a reference depth-averaged stress <sigma>::
-
-    eta_a = <sigma> * A_bar / F_a,   eta_f = <sigma> / sigma_b,   A_bar = 2 r_bar * 1 m.
-
-snowjax computes <sigma> *from the set-up* (not measured and iterated as the paper did): for a
-lithostatic column the base normal stress is the flow's weight per length,
-``P_base = M g cos(theta) / L``, and the depth average of a linearly increasing stress is
-``P_base / 2`` (:func:`reference_stress`). With the default set-up this is about 4.7 kPa. The
-value used is stored in every result so that a different choice can be compared.
+    F_a, sigma_b = cohesion_from_eta(2.2, 0.9, reference_stress(total_mass, Config()), 0.04)
+    params = Params(bond_force=F_a, bond_strength=sigma_b, ground_friction=0.4)
 """
 
 from __future__ import annotations
@@ -54,8 +47,7 @@ class Params(NamedTuple):
       stiffness_ratio: kappa = k_n / k_s (PFC's normal-to-shear ratio), also for bonds [-].
       friction: particle-particle Coulomb coefficient mu_p [-].
       ground_friction: particle-ground Coulomb coefficient mu_g [-], in [0, 1].
-      damping_normal: normal dashpot critical-damping ratio beta_n [-], in [0, 1).
-      damping_shear: shear dashpot critical-damping ratio beta_s [-], in [0, 1).
+      damping_normal, damping_shear: dashpot critical-damping ratios beta_n, beta_s [-], [0, 1).
       bond_force: aggregation threshold F_a [N]: a bond forms when F_c > F_a.
       bond_strength: bond tensile strength sigma_b [Pa].
       shear_strength_ratio: tau_b / sigma_b [-] (paper: 0.5).
@@ -118,35 +110,18 @@ class Config:
     """Static configuration: shapes, time step, numerics. Hashable; changing it recompiles.
 
     Attributes:
-      length: period of the domain along the slope, L [m].
-      height: height of the initial packing region, H [m] (no top boundary during the flow).
+      length, height: period along the slope L and height of the initial packing H [m].
       r_min, r_max: flowing-disk radii, uniform in [r_min, r_max] [m].
-      ground_radius: radius of the fixed ground disks r_g [m]; length must be a multiple of 2 r_g.
-      volume_fraction: target packing fraction of the initial column [-].
-      n_particles: number of flowing disks; None picks it from the volume fraction (~1300).
-      density: particle density [kg m-3].
-      dt: time step [s]; must be below :func:`snowjax.stability.critical_time_step`.
-      skin: neighbour-list skin [m]; cutoff = 2 r_max + skin.
-      capacity_multiplier: head room of the contact table's cells on allocation (factor).
-      row_headroom: slots added to the fullest row of the contact table on allocation; a row
-        that fills up later is reallocated (one recompile).
-      dp_mode: PFC dashpot mode. 0: full normal and shear dashpots; 1: normal dashpot may not
-        make the total normal force tensile; 2: as 0, but the shear dashpot is inactive while the
-        contact slides; 3: both restrictions. Default 2: the normal dashpot is complete, so a
-        head-on collision has e = exp(-beta pi / sqrt(1 - beta^2)) exactly (tested), and a
-        sliding contact transmits exactly mu F_n (Coulomb), as PFC's slip-limited shear dashpot.
-      ground_damping_mass: mass used in the dashpot of a ground contact. "harmonic": PFC read
-        literally, ground disks are balls of the same density held fixed, m_c = m_i m_g/(m_i+m_g);
-        "ball": m_c = m_i (a stiffer-damped choice; moves the slip velocity by 1-2 m/s).
-      dtype: "float32" or "float64".
-      rebuild_safety: the neighbour list is rebuilt once the displacement criterion reaches
-        (1 - rebuild_safety) * skin; reaching the full skin is flagged as an error.
-      max_overlap_ratio: an overlap above this fraction of the smaller radius of the pair (the
-        smaller disk's centre reaching the other's surface, where the contact geometry stops
-        meaning anything), or a flowing disk below the ground-disk centres, is a runaway (a
-        failed run). With the paper's soft disks (E = 1 MPa) impacts at 20 m/s relative speed
-        and a bonded plug dragged over the ground roughness legitimately reach overlaps of
-        30-90 % of r_min, so the default is 1.0.
+      ground_radius: r_g of the fixed ground disks [m]; length must be a multiple of 2 r_g.
+      volume_fraction, n_particles: target packing fraction [-], or the number of flowing disks.
+      density: particle density [kg m-3]. dtype: "float32" or "float64".
+      dt: time step [s], below :func:`snowjax.stability.critical_time_step`.
+      skin: neighbour skin [m] (cutoff 2 r_max + skin); rebuild_safety: rebuild at
+        (1 - rebuild_safety) skin, a full skin is an error.
+      capacity_multiplier, row_headroom: head room of the table's cells (factor) and rows (slots).
+      dp_mode: PFC dashpot mode 0-3 (default 2: no shear dashpot while sliding; MODEL.md §3).
+      ground_damping_mass: "harmonic" (m_c = m_i m_g / (m_i + m_g)) or "ball" (m_c = m_i).
+      max_overlap_ratio: overlap / smaller radius that counts as a runaway (MODEL.md §7).
     """
 
     length: float = 3.2

@@ -26,10 +26,14 @@ def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
 
     Works on single vectors and on arrays of vectors ([..., 2]). With ``use_jax_md_wrap`` the
     x component uses ``jax_md.space.periodic_displacement`` / ``periodic_shift`` verbatim; by
-    default it uses the same minimum-image convention written with ``round`` / ``floor``
-    instead of ``jnp.mod``: on this CPU XLA lowers ``mod`` to a scalar libm call, 16.7 us per
-    6000 pairs against 0.8 us (``python benchmarks/space_wrap.py``). Both agree to rounding
-    (tests/test_space.py).
+    default the same minimum image written with ``round`` / ``floor`` instead of ``jnp.mod``,
+    which is much faster on CPU (docs/PERFORMANCE.md, "Earlier measurements"). Both agree to
+    rounding (tests/test_space.py).
+
+    Example::
+
+        space = strip(3.2)
+        space.displacement(jnp.array([0.1, 1.0]), jnp.array([3.1, 0.5]))  # [0.2, 0.5] m
     """
     if use_jax_md_wrap:
 

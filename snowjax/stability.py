@@ -17,6 +17,15 @@ __all__ = ["critical_time_step", "check_time_step"]
 
 
 def critical_time_step(config: Config, params: Params = Params(), max_coordination: int = 6):
+    """Largest stable time step [s] of the leapfrog scheme (docs/MODEL.md §7).
+
+    Uses the lightest disk (``config.r_min``, ``config.density``), the stiffest pair (contact
+    and bond springs in parallel, from ``params``) and ``max_coordination`` neighbours.
+
+    Example::
+
+        critical_time_step(Config())  # 1.31e-4 s with the defaults
+    """
     r = config.r_min
     m = config.density * math.pi * r * r
     kn = float(params.youngs_modulus)  # 2 min(r)/(r_i + r_j) <= 1

@@ -1,18 +1,12 @@
 """The contact table: each pair once, in its owner's row, plus a reverse index for the other end.
 
-Row i (one per disk up to the last flowing one) lists, in K slots, the disks j it *owns* among
-those with centre distance d_ij < r_i + r_j + skin at the last build (index N = empty). A
-rowed disk owns the neighbours on its right (x_j - x_i > 0, minimum image; ties: above), a
-half shell, so in a packing every disk owns 2-4 pairs; a disk without a row (ground beyond the
-last flowing disk) never owns, and ground-ground pairs are never listed. A pair's history lives
-in its one slot, so the two ends cannot disagree. The reverse index lists, for each row, the
-slots owned by its other neighbours: the step gathers the non-owner's share of the force from
-there instead of a scatter-add.
-
-The build bins disks into cells of width >= 2 r_max + skin (periodic in x, clipped in y),
-sorts them by cell and tests the candidates of the 9 neighbouring cells. History follows a
-rebuild by matching each new slot against the old slots of both ends' rows (a pair that turned
-past the vertical changes owner). :mod:`snowjax.neighbors` decides when to rebuild.
+Row i (one per disk up to the last flowing one) lists in K slots the disks j it owns among
+those with d_ij < r_i + r_j + skin at the last build (index N = empty): its neighbours on the
+right (minimum image; ties: above). Ground-ground pairs are never listed. A pair's history
+lives in its one slot; the reverse index lists, for each row, the slots owned by its other
+neighbours, so the step gathers the non-owner's share instead of a scatter-add. A rebuild
+carries the history over by pair identity; :mod:`snowjax.neighbors` decides when. The build
+and the remap: docs/MODEL.md §8 and docs/NOTES.md §4.
 """
 
 from __future__ import annotations
@@ -203,8 +197,8 @@ def _counts(b: TableBuilder, position):
 def _smallest(cand, keep, k: int, n: int):
     """[k, R] the k smallest kept candidates of each row, ascending (N = none), and overflow.
 
-    k rounds of a column minimum over the M candidates (XLA's CPU sort, which top_k and argsort
-    lower to, cost 3.7 ms for this job).
+    k rounds of a column minimum over the M candidates, faster on CPU than XLA's sort, which
+    top_k and argsort lower to (docs/PERFORMANCE.md, "What made the difference").
     """
     key = stored(jnp.where(keep, cand, n), cand[0, 0] >= 0)  # computed once, not per round
     prev = jnp.full(key.shape[1:], -1, key.dtype)

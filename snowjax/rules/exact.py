@@ -7,6 +7,8 @@ from typing import NamedTuple
 
 
 class ExactRule(NamedTuple):
+    """Hard thresholds: states 0 or 1 (docs/MODEL.md §4)."""
+
     def survival(self, sigma, tau, sigma_b, tau_b):
         return ((sigma < sigma_b) & (tau < tau_b)).astype(sigma.dtype)
 
