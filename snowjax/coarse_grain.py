@@ -345,7 +345,10 @@ def _wbar_cumulative(s):
     hh = (
         jnp.arcsin(cs) + cs * a * (3.0 - 16.0 / 3.0 * cs**2 - 8.0 / 3.0 * cs**4) + 6.0 * cs**5 * at
     ) / jnp.pi
-    hh = jnp.where(inside, hh, jnp.where(c <= 0.0, 0.0, 0.5))
+    # outside (0, 1), H is 0 (c = 0) or 1/2 (c >= 1); choose by c < 1/2, not by c <= 0: under
+    # jit the mask and this choice can come from two fusions that round s differently, and a
+    # disk on a cell edge (c ~ 1e-17 classed as outside) then lost or doubled half its mass
+    hh = jnp.where(inside, hh, jnp.where(c < 0.5, 0.0, 0.5))
     return 0.5 + jnp.sign(s) * hh
 
 

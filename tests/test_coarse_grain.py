@@ -379,6 +379,28 @@ def test_lattice_density_and_mass_conservation_in_x_averaged_mode():
     assert abs(np.asarray(fb3.density).sum() * dy * L / (m * len(pos3)) - 1) < 1e-12
 
 
+def test_a_disk_on_a_cell_edge_or_a_grid_height_keeps_its_mass():
+    """A disk exactly on a boundary between two y cells puts half its mass in each (binned),
+    and one exactly at a grid height gives the kernel's peak there (point samples), in the
+    compiled fields as in the formulas. Lattices hit such heights: (found by the profile test:
+    under jit the kernel's branch mask and its value were computed in two fusions, rounded
+    differently, and a disk on a cell edge lost or doubled half its mass)."""
+    r = 0.0135
+    area = np.pi * r**2
+    for y in (0.2, 0.28, 0.1 + 6 * 0.03, 0.36, 0.12 + 2 * 0.04):  # cell edges at 0.04 + 0.08 k
+        fb = cg.fields(snapshot(np.array([[0.5, y]]), rad=r), LA, YA, DXA, H, x_averaged=True,
+                       y_binned=True)
+        phi = np.asarray(fb.volume_fraction)[:, 0] * DXA * LA / area  # share of the disk
+        k = int(round((y - 0.04) / DXA))  # the cell above the edge
+        assert phi.sum() == pytest.approx(1.0, abs=1e-12), (y, phi)
+        np.testing.assert_allclose(phi[k : k + 2], 0.5, atol=1e-12, err_msg=str(y))
+    for y in (0.16, 0.24, 0.1 + 2 * 0.03, 0.12 + 3 * 0.04):  # grid heights 0.08 k
+        fp = cg.fields(snapshot(np.array([[0.5, y]]), rad=r), LA, YA, DXA, H, x_averaged=True)
+        phi = np.asarray(fp.volume_fraction)[:, 0]
+        k = int(round(y / DXA))
+        assert phi[k] == pytest.approx(area * 4 / (np.pi * H * LA), rel=1e-12), (y, phi)
+
+
 def test_kinetic_stress_of_two_coincident_disks():
     v0, w = np.array([2.0, 0.5]), np.array([0.3, -0.7])
     pos = np.array([[0.5, 0.41], [0.5, 0.41]])
