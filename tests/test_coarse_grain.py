@@ -647,9 +647,31 @@ def test_fields_series_and_float32():
     )
 
 
+def _lucy_x_integral(u, h):
+    """int W(sqrt(x^2 + u^2)) dx over the line at offset u (numpy, Gauss-Legendre on each half
+    chord [0, a], where the integrand is smooth; the 2D Lucy kernel written out here,
+    independent of snowjax.coarse_grain)."""
+    u = np.atleast_1d(np.asarray(u, float))
+    out = np.zeros_like(u)
+    inside = np.abs(u) < h
+    a = np.sqrt(h * h - u[inside] ** 2)
+    xg, wg = np.polynomial.legendre.leggauss(48)
+    x = 0.5 * a[:, None] * (xg[None, :] + 1.0)
+    q = np.minimum(np.hypot(x, u[inside, None]) / h, 1.0)
+    w = 5 / (np.pi * h**2) * (1 - q) ** 3 * (1 + 3 * q)
+    out[inside] = 2.0 * np.sum(0.5 * a[:, None] * wg[None, :] * w, axis=1)
+    return out
+
+
 def test_profiles_statistics_and_flow_height():
-    s, top, r = 0.03, 0.6, 0.0135
-    base = lattice(LA, s, 0.1, top - 0.5 * s, x_off=0.005)  # a layer occupying [0.085, 0.595]
+    # a square lattice of spacing s = dy / 2 (12 rows at 0.12 + 0.04 m, 40 columns): its rows
+    # sit on grid heights (0.16, 0.24, ...) and on cell edges (0.2, 0.28, ...); the volume
+    # fraction of the infinite lattice is pi r^2 / s^2 = 0.636
+    s, r = 0.04, 0.018
+    top = 0.56 + 0.5 * s  # a layer occupying [0.10, 0.58]
+    base = lattice(LA, s, 0.12, 0.56, x_off=0.005)
+    assert base.shape == (12 * 40, 2)
+    phi_lattice = np.pi * r**2 / s**2
     t_n = 5
     shifts = np.linspace(0.0, 0.01, t_n)
     speeds = 2.0 + 0.5 * np.arange(t_n)
@@ -658,18 +680,43 @@ def test_profiles_statistics_and_flow_height():
         p = base + np.array([shifts[t], 0.0])
         frames.append(snapshot(p, np.tile([speeds[t], 0.1], (len(p), 1)), rad=r))
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
-    for kw in [{}, {"x_averaged": True}]:
+    # independent references for the volume fraction: the 2D point samples (dense numpy
+    # evaluation, averaged over columns and frames) and the x-average (the kernel's x integral
+    # summed over the rows, nx / L disks per metre in each)
+    m = np.full(len(base), 500 * np.pi * r**2)
+    dense = np.mean([dense_reference(base + np.array([sh, 0.0]), np.zeros_like(base), m,
+                                     np.full(len(base), r), LA, YA, DXA, H)[2].mean(axis=1)
+                     for sh in shifts], axis=0)
+    rows_y = np.unique(base[:, 1])
+    x_avg = np.pi * r**2 * 40 / LA * np.sum(_lucy_x_integral(YA[:, None] - rows_y[None, :], H)
+                                             .reshape(len(YA), -1), axis=1)
+    for kw, ref in [({}, dense), ({"x_averaged": True}, x_avg)]:
         prof = cg.profiles(stacked, LA, YA, DXA, H, **kw)
-        rows = np.asarray(prof.n_valid) > 0
+        n_valid = np.asarray(prof.n_valid)
+        rows = n_valid > 0
         assert rows.sum() >= 5
-        assert np.allclose(np.asarray(prof.velocity_x)[rows], speeds.mean(), atol=0.3)
+        # every valid row has all its (x, t) samples here (one layer, shifted in x only), and
+        # every sample of frame t has u = speeds[t]: the row mean is exactly their mean
+        assert set(n_valid[rows]) == {t_n * (1 if kw else int(round(LA / DXA)))}
+        np.testing.assert_allclose(np.asarray(prof.velocity_x)[rows], speeds.mean(), rtol=1e-12)
         assert np.allclose(np.asarray(prof.velocity_y)[rows], 0.1, atol=1e-12)
         assert np.allclose(np.asarray(prof.velocity_y_std)[rows], 0.0, atol=1e-12)
         assert np.all(np.isnan(np.asarray(prof.velocity_x)[~rows]))
         assert np.asarray(prof.flow_height_per_frame).shape == (t_n,)
         assert abs(float(prof.flow_height) - top) < 0.5 * DXA
         assert np.asarray(prof.stress).shape == (len(YA), 2, 2)
-        assert np.asarray(prof.volume_fraction).max() > 0.5
+        phi = np.asarray(prof.volume_fraction)
+        # (point samples of a kernel 2.4 s wide alias the lattice: 0.688 here, not 0.636)
+        np.testing.assert_allclose(phi, ref, rtol=1e-10, atol=1e-12, err_msg=str(kw))
+    # cells of height dy = 2 s average the aliasing out: the interior cells (every lattice row
+    # within h of them present) hold the lattice's exact volume fraction
+    prof = cg.profiles(stacked, LA, YA, DXA, H, x_averaged=True, y_binned=True)
+    interior = (YA - 0.5 * DXA - H > 0.08) & (YA + 0.5 * DXA + H < 0.60)
+    assert interior.sum() == 4
+    np.testing.assert_allclose(np.asarray(prof.volume_fraction)[interior], phi_lattice,
+                               rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(prof.velocity_x)[np.asarray(prof.n_valid) > 0],
+                               speeds.mean(), rtol=1e-12)
     # with every (x, t) sample equally valid the std is that of the frame speeds
     prof = cg.profiles(stacked, LA, YA, DXA, H, x_averaged=True)
     inner = (YA > 0.2) & (YA < 0.5)

@@ -54,6 +54,16 @@ def test_positive_and_weighted_by_the_spreads(front):
     np.testing.assert_allclose(terms.residual, 1.0, rtol=1e-12)
     sigma2 = 2 * front.velocity_std**2 + 0.5**2  # s_meas^2 + s_sim^2 + floor^2
     np.testing.assert_allclose(chi2, np.mean(1.0 / sigma2), rtol=1e-12)
+    # a simulated spread unlike the measured one (0.3 m/s + 0.1 y, linear, so that the
+    # interpolation to the measured heights is exact): each spread enters once, in quadrature
+    s_sim = 0.3 + 0.1 * sim.height
+    other = shifted._replace(velocity_std=s_sim)
+    chi2, terms = velocity_misfit(other, front, floor_m_s=0.5, return_residuals=True)
+    y, s_meas = np.asarray(front.height), np.asarray(front.velocity_std)
+    sigma2 = s_meas**2 + (0.3 + 0.1 * y) ** 2 + 0.5**2
+    assert np.max(np.abs(s_meas - (0.3 + 0.1 * y))) > 0.2  # not the measured spread
+    np.testing.assert_allclose(terms.sigma, np.sqrt(sigma2), rtol=1e-12)
+    np.testing.assert_allclose(chi2, np.mean(1.0 / sigma2), rtol=1e-12)
 
 
 def test_only_the_dense_layer_counts(front):
