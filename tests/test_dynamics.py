@@ -25,13 +25,30 @@ def momentum(state, system):
     return np.asarray(jnp.sum(m * state.velocity, axis=0))
 
 
+def bond_events(sim, st, p, n):
+    """Run n steps; count, per step, the table slots whose bond formed (0 -> 1) or broke
+    (1 -> 0) within the step (steps that rebuilt the table are not compared)."""
+
+    def body(s, _):
+        s1 = sim.step_fn(s, p)
+        same = s1.rebuilds == s.rebuilds
+        b0, b1 = s.history.bond > 0.5, s1.history.bond > 0.5
+        formed = jnp.where(same, jnp.sum(~b0 & b1), 0)
+        broke = jnp.where(same, jnp.sum(b0 & ~b1), 0)
+        return s1, (formed, broke)
+
+    st, (formed, broke) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(st)
+    return st, int(jnp.sum(formed)), int(jnp.sum(broke))
+
+
 def test_linear_momentum_conserved_with_contacts_and_bonds():
     system, sim, st, cfg = gas()
     p = free_params(bond_force=20.0, bond_strength=3e3)  # bonds form and break
     p0 = momentum(st, system)
-    st = run_steps(sim, st, p, 4000)
+    st, formed, broke = bond_events(sim, st, p, 4000)
     assert int(st.error) == 0
-    assert float(jnp.sum(st.history.bond)) > 0  # bonds were made
+    assert float(jnp.sum(st.history.bond)) > 0  # bonds are there at the end
+    assert formed > 0 and broke > 0, (formed, broke)  # and bonds were made and broken
     np.testing.assert_allclose(momentum(st, system), p0, atol=1e-10 * np.abs(p0).sum() + 1e-11)
 
 
