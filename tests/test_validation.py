@@ -1,7 +1,9 @@
 """Bad input gets a clear error that names the value and what is allowed."""
 
 import dataclasses
+import math
 
+import numpy as np
 import pytest
 
 from snowjax.params import Config, ParameterError, Params, cohesion_from_eta, validate_params
@@ -62,15 +64,115 @@ def test_mu_g_outside_range():
         RunSpec(ground_friction=1.2)
 
 
+def _limit(m, k_normal, k_shear, beta, coordination):
+    """dt_c = 2 / omega (sqrt(1 + beta^2) - beta), omega = sqrt(coordination) x the faster of
+    the pair's normal mode (reduced mass m/2) and its tangential mode (the contact point of a
+    free disk has the effective mass m/3: reduced m/6)."""
+    omega = math.sqrt(coordination) * max(math.sqrt(k_normal / (m / 2)),
+                                          math.sqrt(k_shear / (m / 6)))
+    return 2.0 / omega * (math.sqrt(1.0 + beta**2) - beta)
+
+
 def test_time_step_above_stability_limit():
     cfg = Config()
     limit = critical_time_step(cfg)
-    assert 1e-4 < limit < 1e-3  # the default dt = 1e-4 s is stable
+    # the defaults written out: the lightest disk (r_min = 0.032 m, rho = 500), contact and bond
+    # springs in parallel (E + E_b for equal radii), k_s = k_n / kappa (kappa = 0.5), six
+    # neighbours, beta = 0.5
+    m = 500.0 * math.pi * 0.032**2
+    assert limit == pytest.approx(_limit(m, 2e6, 4e6, 0.5, 6), rel=1e-12)
+    assert limit == pytest.approx(1.3064e-4, rel=1e-4)  # the default dt = 1e-4 s is stable
     check_time_step(cfg)
     with pytest.raises(ParameterError, match="above the stability limit"):
-        check_time_step(dataclasses.replace(cfg, dt=2 * limit))
-    # a stiffer material lowers the limit
-    assert critical_time_step(cfg, Params(youngs_modulus=1e8, bond_youngs_modulus=1e8)) < limit
+        check_time_step(dataclasses.replace(cfg, dt=1.01 * limit))
+    # each ingredient: damping, stiffness, mass, coordination
+    p0 = Params(damping_normal=0.0, damping_shear=0.0)
+    assert critical_time_step(cfg) / critical_time_step(cfg, p0) == pytest.approx(
+        math.sqrt(1.25) - 0.5, rel=1e-12)
+    stiff = Params(youngs_modulus=1e8, bond_youngs_modulus=1e8)
+    assert critical_time_step(cfg, stiff) == pytest.approx(limit / 10, rel=1e-12)
+    assert critical_time_step(cfg.replace(r_min=0.016)) == pytest.approx(limit / 2, rel=1e-12)
+    assert critical_time_step(cfg, max_coordination=1) == pytest.approx(limit * math.sqrt(6),
+                                                                        rel=1e-12)
+
+
+def _growth(cfg, radii, mobile, pos, vel, params, steps, rest, bonded=False):
+    """Run ``steps`` steps; the largest |x_0 - rest| of disk 0 along the mode (x for a
+    horizontal pair, y for a vertical one) over the rest of the run and over its last quarter,
+    each divided by that over the first 5 steps (NaN if the run blew up), and the final
+    state."""
+    import jax
+    import jax.numpy as jnp
+
+    from snowjax.rules import ExactRule
+    from snowjax.step import simulator
+
+    system = make_system(radii, mobile, cfg)
+    sim = simulator(system, cfg, ExactRule())
+    st = sim.init_fn(pos, vel)
+    if bonded:  # the pair starts bonded, unloaded
+        bond = jnp.where(st.neighbors.nbr < len(radii), 1.0, 0.0).astype(st.history.bond.dtype)
+        st = st._replace(history=st.history._replace(bond=bond))
+    axis = 0 if abs(pos[1][0] - pos[0][0]) > abs(pos[1][1] - pos[0][1]) else 1
+
+    def body(s, _):
+        s = sim.step_fn(s, params)
+        return s, s.position[0, axis]
+
+    st, x = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))(st)
+    dev = np.abs(np.asarray(x) - rest)
+    first = np.max(dev[:5])
+    return float(np.max(dev[5:]) / first), float(np.max(dev[-(steps // 4):]) / first), st
+
+
+@pytest.mark.parametrize("factor", [0.9, 1.1])
+def test_the_stability_limit_separates_stable_from_unstable_runs(factor):
+    """The leapfrog step with the dashpot on v(t - dt/2) is stable for dt < 2 / omega (sqrt(1 +
+    beta^2) - beta) (for h = omega dt the amplification matrix has trace 2 - 2 beta h - h^2 and
+    determinant 1 - 2 beta h; at 1.1 times the limit one eigenvalue is -2.43 undamped, -1.46
+    at beta = 0.5). Two one-mode systems, nudged at 1 um/s, run at 0.9 and 1.1 times it:
+
+    * undamped: two bonded r_min disks (contact E 1e-6 Pa, bond E_b 1 MPa, kappa 100 so that
+      the normal mode is the fastest), whose limit is ``critical_time_step`` with one
+      neighbour: head-on, the oscillation keeps its size at 0.9 and blows up at 1.1;
+    * damped (beta 0.5): a disk resting on a ground disk of its size under gravity, damped with
+      its own mass (ground_damping_mass "ball": damping ratio exactly beta), k = E: a vertical
+      oscillation about the overlap m g / k decays at 0.9 and grows at 1.1.
+    """
+    import jax.numpy as jnp
+
+    r, v0 = 0.032, 1e-6
+    m = 500.0 * math.pi * r**2
+    p = Params(youngs_modulus=1e-6, bond_youngs_modulus=1e6, stiffness_ratio=100.0,
+               damping_normal=0.0, damping_shear=0.0, gravity=0.0, bond_force=1e12,
+               bond_strength=1e12).astype(jnp.float64)
+    cfg = Config(dtype="float64")
+    dt_c = critical_time_step(cfg, p, max_coordination=1)
+    assert dt_c == pytest.approx(2.0 / math.sqrt(1e6 / (m / 2)), rel=1e-6)  # the bond's mode
+    growth, _, st = _growth(cfg.replace(dt=factor * dt_c), [r, r], [True, True],
+                            np.array([[1.0, 1.0], [1.0 + 2 * r, 1.0]]),
+                            np.array([[v0, 0.0], [-v0, 0.0]]), p, 200, 1.0, bonded=True)
+    if factor < 1:
+        assert int(st.error) == 0 and float(jnp.sum(st.history.bond)) > 0
+        assert growth < 1.5, growth  # bounded (undamped: it does not decay either)
+    else:
+        assert not growth < 1e3, growth  # (NaN: blown up)
+
+    rg, beta, g = 0.04, 0.5, 9.81
+    m = 500.0 * math.pi * rg**2
+    omega = math.sqrt(1e6 / m)
+    dt_d = 2.0 / omega * (math.sqrt(1 + beta**2) - beta)
+    q = Params(damping_normal=beta, damping_shear=beta, gravity=g, slope=0.0, bond_force=1e12,
+               bond_strength=1e12).astype(jnp.float64)
+    rest = 2 * rg - m * g / 1e6  # the overlap m g / k carries the weight
+    growth, late, st = _growth(Config(dtype="float64", dt=factor * dt_d,
+                                      ground_damping_mass="ball"),
+                               [rg, rg], [True, False], np.array([[1.0, rest], [1.0, 0.0]]),
+                               np.array([[0.0, v0], [0.0, 0.0]]), q, 80, rest)
+    if factor < 1:
+        assert int(st.error) == 0 and growth < 1.0 and late < 1e-6, (growth, late)  # decays
+    else:
+        assert not growth < 1e3, growth
 
 
 def test_negative_radius():
