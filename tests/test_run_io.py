@@ -42,14 +42,48 @@ def test_dataset_contract(quick_file):
     assert ds.attrs["bond_force_F_a_N"] == pytest.approx(
         ds.attrs["sigma_ref_Pa"] * 2 * r_mean / 0.1)
     assert ds.attrs["bond_strength_sigma_b_Pa"] == pytest.approx(ds.attrs["sigma_ref_Pa"] / 10)
-    # a flowing column: positive velocities, pressure rising towards the base
+    # <sigma> = M g cos(theta) / (2 L), with M from the file's mass-conserving density
+    y, rho = ds["height"].values, ds["density"].values
+    dy, length = float(y[1] - y[0]), ds.attrs["config_length"]
+    mass = float(np.sum(rho) * dy * length)
+    g_n = ds.attrs["param_gravity"] * np.cos(ds.attrs["param_slope"])
+    assert ds.attrs["sigma_ref_Pa"] == pytest.approx(mass * g_n / (2 * length), rel=1e-5)
+    # a flowing column: it moves downslope in every bin with material, the profile's
+    # mass-weighted mean is the recorded mean velocity (measured 1.80 and 1.80 m/s), and the
+    # column gains at most g sin(theta) per second (the ground only holds it back)
     v = ds["velocity"].values
-    assert np.nanmax(v) > 0.5
-    p = ds["pressure"].values
-    assert np.nanmax(p[:3]) > np.nanmax(p[-3:])
+    body = np.isfinite(v)
+    assert body.sum() >= 8 and np.all(v[body] > 0)
+    frames = int(ds.attrs["frames"])
+    series = ds["mean_velocity"].values
+    assert float(np.sum(rho[body] * v[body]) / np.sum(rho[body])) == pytest.approx(
+        float(np.mean(series[-frames:])), rel=0.03)
+    gain = np.diff(series) / np.diff(ds["time"].values)
+    g_t = ds.attrs["param_gravity"] * np.sin(ds.attrs["param_slope"])
+    assert np.max(gain) < g_t, (gain, g_t)  # measured 2.6 against 4.1 m/s2
+    # the lowest bin carries the weight above it (measured 2963 against 2893 Pa)
+    k = int(np.argmax(body))
+    above = g_n * (0.5 * rho[k] + np.sum(rho[k + 1 :])) * dy
+    assert ds["stress_yy"].values[k] == pytest.approx(above, rel=0.1)
     # the mass-conserving volume fraction is physical everywhere, including next to the ground
     phi = ds["volume_fraction"].values
     assert np.nanmax(phi) < 0.95 and np.nanmax(phi) > 0.5
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "at CI size (124 disks, 10 frames over 1 s of a transient flow) sigma_yy is carried by a "
+    "few force chains: bins deviate from the lithostatic g cos(theta) int rho dy by up to 45 % "
+    "(2026-12-17), and the pressure is not monotone; a tight check needs a steady, full-size "
+    "run (snowjax reproduce)"))
+def test_stress_is_lithostatic_bin_by_bin(quick_file):
+    ds = read_dataset(quick_file)
+    y, rho = ds["height"].values, ds["density"].values
+    dy = float(y[1] - y[0])
+    g_n = ds.attrs["param_gravity"] * np.cos(ds.attrs["param_slope"])
+    body = np.flatnonzero(np.isfinite(ds["velocity"].values))[:-2]  # not the dilute top
+    above = np.array([g_n * (0.5 * rho[k] + np.sum(rho[k + 1 :])) * dy for k in body])
+    np.testing.assert_allclose(ds["stress_yy"].values[body], above, rtol=0.1)
+    assert np.all(np.diff(ds["pressure"].values[body]) <= 0)
 
 
 def test_netcdf_round_trip(quick_file, tmp_path):
