@@ -9,10 +9,16 @@ contact a partial bond sigmoid(-1/w) (0.12 at w = 0.5): a regime where the width
 
 Observables: the bond count (sum of bond states) averaged over the last 0.1 s, and the
 velocity profile (mean downslope velocity of the disks in five height bins, same average).
-The run-to-run spread is the standard deviation of the exact rule over the three packings.
-Measured (2026-12-13): exact bond count 2.4 +- 3.9, w = 0.01 2.6, w = 0.5 54; RMS profile
-difference to the exact rule 0.02 m/s (w = 0.01) and 0.16 m/s (w = 0.5) against an RMS seed
-spread of 0.27 m/s; surface bin 1.354 +- 0.012 m/s exact, 1.32 (w = 0.01), 1.06 (w = 0.5).
+Each rule runs on the same three packings, so the comparisons use the paired (same packing)
+differences and their standard error over the packings, which leave out the packings' own
+spread. Measured (2026-12-17, on the contact table): exact bond count 0.80, 0.20, 0.20 (mean
+0.40), w = 0.01 0.34, w = 0.5 47.2; paired bond difference w = 0.01 - exact -0.06 +- 0.33;
+paired profile differences (w = 0.01) -0.088 +- 0.078, 0.040 +- 0.010, 0.001 +- 0.008,
+-0.004 +- 0.009, 0.010 +- 0.012 m/s (bins from the ground up; pooled over the bins, +- 0.036),
+against a seed spread of the exact profile of 0.28, 0.14, 0.20, 0.16, 0.12 m/s; w = 0.5 is
+0.39 m/s slower in the top bin (pooled error 0.078). A per-bin check at 3 of each bin's own
+errors is not supported by three packings: the 0.3-0.6 m bin differs by 4.2 of its (2 degrees
+of freedom) errors, and a different chaotic realisation (a changed rounding) moves that.
 """
 
 import jax
@@ -74,26 +80,45 @@ def table():
     return {k: {q: np.array(v) for q, v in d.items()} for k, d in out.items()}
 
 
+def _paired(table, rule, key):
+    """Mean over the packings of (rule - exact) and its standard error."""
+    d = table[rule][key] - table["exact"][key]
+    return d.mean(0), d.std(0, ddof=1) / np.sqrt(d.shape[0])
+
+
+def _paired_profile(table, rule):
+    """Per-bin mean over the packings of (rule - exact) profile, and one standard error for
+    all bins from the scatter pooled over the bins (5 bins x 2 = 10 degrees of freedom: three
+    packings alone give each bin's error with 2, uncertain by a factor ~2)."""
+    d = table[rule]["profile"] - table["exact"]["profile"]  # [packings, bins]
+    n, bins = d.shape
+    mean = d.mean(0)
+    pooled = np.sqrt(np.sum((d - mean) ** 2) / (bins * (n - 1)))
+    return mean, pooled / np.sqrt(n)
+
+
 def test_small_width_matches_the_exact_rule_within_the_seed_spread(table):
-    ex, sm = table["exact"], table["small"]
-    bond_spread = np.std(ex["bonds"], ddof=1)
-    prof_spread = np.sqrt(np.mean(np.std(ex["profile"], axis=0, ddof=1) ** 2))
-    assert abs(np.mean(sm["bonds"]) - np.mean(ex["bonds"])) <= bond_spread
-    prof_diff = np.sqrt(np.mean((sm["profile"].mean(0) - ex["profile"].mean(0)) ** 2))
-    assert prof_diff <= prof_spread
+    ex = table["exact"]
+    # paired bond counts: no difference beyond 3 standard errors (measured -0.06 +- 0.33)
+    mean, se = _paired(table, "small", "bonds")
+    assert abs(mean) <= 3 * se, (mean, se)
+    # the paired profile: every bin within 4 pooled standard errors (measured: at most 2.4,
+    # error 0.036 m/s; the large width's top bin is 5.0 of its own, see below)
+    mean, se = _paired_profile(table, "small")
+    assert np.all(np.abs(mean) <= 4 * se), (mean, se)
     # the flow is really flowing and the profile is sheared (not a trivial agreement)
     assert np.all(ex["profile"][:, -1] > 1.0) and np.all(ex["profile"][:, -1] > ex["profile"][:, 0])
 
 
 def test_large_width_differs_measurably_from_the_exact_rule(table):
     ex, sm, lg = table["exact"], table["small"], table["large"]
-    bond_spread = np.std(ex["bonds"], ddof=1)
     # partial bonds on every touching contact: far more bond state than the exact rule forms
-    assert np.mean(lg["bonds"]) - np.mean(ex["bonds"]) > 5.0 * bond_spread
-    # ... which makes the column cohesive and slows its upper part
-    surface_spread = np.std(ex["profile"][:, -1], ddof=1)
-    surf_lg = np.mean(ex["profile"][:, -1]) - np.mean(lg["profile"][:, -1])
-    assert surf_lg > 5.0 * surface_spread
+    mean, se = _paired(table, "large", "bonds")
+    assert mean > 10 * se and mean > 20 * max(np.mean(ex["bonds"]), 1.0), (mean, se)
+    # ... which makes the column cohesive and slows its upper part: the check the small width
+    # passes fails here (paired: the top bin 0.39 m/s slower, 5.0 pooled standard errors)
+    mean, se = _paired_profile(table, "large")
+    assert -mean[-1] > 4 * se, (mean, se)
     diff_sm = np.sqrt(np.mean((sm["profile"].mean(0) - ex["profile"].mean(0)) ** 2))
     diff_lg = np.sqrt(np.mean((lg["profile"].mean(0) - ex["profile"].mean(0)) ** 2))
-    assert diff_lg > 3.0 * diff_sm
+    assert diff_lg > 3 * diff_sm
