@@ -2,6 +2,7 @@
 curvature fit, settings validation, the result file with resume, and the twin experiment."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -179,19 +180,33 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     that it is uncertain. At this CI size (~130 disks, 2.5 s non-steady flows) the data
     constrain the parameters weakly: on 2026-12-13 both starts ended near mu_g = 0.45 (truth
     0.25) and the curvature batch found a non-positive Fisher eigenvalue, so the reported
-    uncertainty was unbounded in one direction (see the issue 4 note)."""
+    uncertainty was unbounded in one direction (see the issue 4 note). Where the std is
+    infinite, the finite claim the fit makes is along its constrained directions (Fisher
+    eigenvalue w > 0, std 1 / sqrt(w) in u): the truth must lie within 3 of those stds along
+    each of them (2026-12-17: two unconstrained directions, the third's projection -0.166 with
+    std 0.082, 2.0 std)."""
     ds, profile, *_ = twin
     assert ds.attrs["status"] == "complete"
     w = ds["fisher_eigenvalues"].values
     assert int(ds.attrs["unconstrained_directions"]) == int(np.sum(w <= 0))
     for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
         est, std = float(ds[name]), float(ds[f"{name}_std"])
-        assert std >= float(ds[f"{name}_start_spread"])  # never below the starts' scatter
         assert float(ds[f"{name}_conditional_std"]) <= std  # the others held: never wider
         assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
-    # the fit improved on its starts and the profile provenance is carried into the file
+    v = ds["fisher_eigenvectors"].values
+    best = np.array([float(ds[name]) for name in ("eta_a", "eta_f", "mu_g")])
+    bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
+    du = to_unconstrained(np.array(TRUTH), bounds) - to_unconstrained(best, bounds)
+    constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
+    assert constrained.size >= 1  # something is claimed
+    for m in constrained:
+        proj, sd = float(v[:, m] @ du), 1.0 / math.sqrt(w[m])
+        assert abs(proj) <= 3.0 * sd, f"mode {m}: truth at {proj:.3g} from the best, std {sd:.3g}"
+    # every start improved on where it began (its best iterate; the last one need not be:
+    # the misfit of a chaotic flow is noisy, and start 0's last step went from 0.54 to 14)
     n = int(ds.attrs["completed_iterations"])
-    assert float(np.nanmin(ds["loss"].values[:n])) < float(np.nanmax(ds["loss"].values[0]))
+    loss = ds["loss"].values[:n]
+    assert np.all(np.nanmin(loss[1:], axis=0) < loss[0]), loss
     assert "twin experiment" in ds.attrs["profile_source"]
     yf = ds["fit_height"].values  # the fitted profile is stored (the bin at y = 0 is empty)
     assert np.all(np.isfinite(ds["fit_velocity"].values[(yf > 0.1) & (yf <= 0.5)]))
@@ -233,7 +248,11 @@ def test_redo_curvature_keeps_the_iterates_and_reruns_the_batch_from_the_start(t
                                np.asarray(fresh), rtol=1e-4)
     back = read_dataset(copy)  # written, and readable
     assert float(back["fit_loss"]) == float(redone["fit_loss"])
-    assert int(back.attrs["unconstrained_directions"]) >= 0
+    # the redone curvature's count of unconstrained directions is that of its eigenvalues
+    w = back["fisher_eigenvalues"].values
+    assert int(back.attrs["unconstrained_directions"]) == int(np.sum(w[np.isfinite(w)] <= 0))
+    assert int(back.attrs["unconstrained_directions"]) == int(redone.attrs[
+        "unconstrained_directions"])
 
 
 def test_fit_file_is_resumable_and_refuses_other_settings(twin):
@@ -277,6 +296,9 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     assert np.isfinite(float(done["fit_loss"]))
 
 
+MU_G_STD_BASELINE = 0.054  # regression baseline: mu_g_std of the twin_mu fit, 2026-12-13
+
+
 @pytest.fixture(scope="module")
 def twin_mu(twin):
     _, _, spec, base, column, _ = twin
@@ -296,7 +318,10 @@ def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncerta
     print(f"mu_g twin: {est:.3f} +- {std:.3f} (curvature {float(ds['mu_g_curvature_std']):.3f},"
           f" start spread {float(ds['mu_g_start_spread']):.3f})")
     assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
-    assert 0.0 < std < 0.1, std
+    # a regression baseline, not a derived bound: MU_G_STD_BASELINE was measured with this
+    # fixture on 2026-12-13 (commit e57b817); 0.1 allows about twice it and stays below the
+    # 0.125 at which the fit could not tell the two halves of the starts' interval apart
+    assert 0.0 < std < 0.1, (std, MU_G_STD_BASELINE)
     assert abs(est - TRUTH[2]) <= 2.0 * std, f"mu_g {est} +- {std} vs {TRUTH[2]}"
     # the fixed parameters stayed where they were put, with no uncertainty from this fit
     assert float(ds["eta_a"]) == pytest.approx(1.0) and float(ds["eta_a_std"]) == 0.0
