@@ -13,11 +13,17 @@ SMALL = dict(
     length=0.8, height=0.6, r_min=R_MIN, r_max=R_MAX, volume_fraction=PHI, ground_radius=R_G
 )
 Y_TOP = SMALL["height"] + 0.25 * np.pi * R_G  # packing ceiling: the column's area is L * H
-# A small column is dominated by its two boundary layers (bumpy ground, flat ceiling), which
-# pack looser than the bulk, so its bulk is squeezed harder than at full size: 3.9-6.2 % of
-# r_min over seeds 0-7 at 0.8 m x 0.6 m, against 1.7-1.9 % at full size (seeds 0-3).
-SMALL_OVERLAP_TOL = 0.07  # fraction of r_min
-FULL_OVERLAP_TOL = 0.025
+# Regression baselines, not derived bounds: the overlap the packer leaves depends on its
+# relaxation schedule (growth stages, anneal, polish), not on a physical law, so these
+# thresholds are measured values with a margin and guard against the packer getting worse.
+# Where they come from: commit 179c042 ("Initial packing by growth and relaxation", 2-core
+# x86, jax 0.10.1): a small column is dominated by its two boundary layers (bumpy ground, flat
+# ceiling), which pack looser than the bulk, so its bulk is squeezed harder than at full size:
+# 3.9-6.2 % of r_min over seeds 0-7 at 0.8 m x 0.6 m (seeds 0 and 2, used below: 4.6 and 4.5 %
+# on 2026-12-17), against 1.67-1.93 % at full size (seeds 0-3; snowjax.packing's docstring).
+# Each threshold is the worst measured value plus 13-30 %.
+SMALL_OVERLAP_TOL = 0.07  # fraction of r_min; regression baseline 0.062 (seeds 0-7)
+FULL_OVERLAP_TOL = 0.025  # regression baseline 0.0193 (seeds 0-3)
 
 
 def _small(seed=0, **kw):
