@@ -38,8 +38,11 @@ def test_every_job_wrote_its_files(quick):
     out, summary = quick
     assert not summary.interrupted and not summary.skipped
     keys = [j.key for j in R.jobs(R.QUICK)]
+    # every job ran to the end: a quick reproduction has no failed job (a ``.failed.json``
+    # would mean a run that raised, e.g. a runaway overlap)
+    assert sorted(p.name for p in out.glob("*.failed.json")) == []
     for key in keys:
-        assert (out / f"{key}.nc").exists() or (out / f"{key}.failed.json").exists(), key
+        assert (out / f"{key}.nc").exists(), key
     for n in range(1, 8):
         assert (out / f"scenario_{n}.png").stat().st_size > 10_000
         assert (out / f"scenario_{n}_particles.png").stat().st_size > 10_000
@@ -108,7 +111,22 @@ def test_scenario_5_slab_keeps_its_bonds_above_a_sheared_layer(quick):
 
 @slow
 def test_higher_ground_friction_is_not_faster(quick):
+    """Fig 7a's bonded plug (eta_a 10, eta_f 0.1) from V_ini = 0 and 1 m/s. A block sliding on
+    the slope (theta = 25 deg) has v(t) = max(V_ini + g (sin theta - mu_g cos theta) t, 0): at
+    mu_g = 0.05 it gains 3.7 m/s2, at 0.5 > tan theta it never starts or slows down. At the
+    middle of the quick mode's recording (t = 2.75 s) the two blocks are 10.2 (V_ini 0) and
+    11.0 m/s (V_ini 1) apart. The plug rides over the bumpy ground row, which holds it back
+    more than mu_g alone: measured (2026-12-15) 7.32 and 8.08 m/s at mu_g 0.05 against 0.006
+    and 0.0004 m/s at 0.5 (stopped, as in the paper), 72 % of the blocks' difference.
+    Required: the mu_g = 0.5 plug stopped and at least half the blocks' difference."""
     out, _ = quick
+    theta, g = 25.0 * np.pi / 180.0, 9.81
+    t_mid = R.QUICK.t_min + 0.5 * R.QUICK.record_duration
+    assert R.QUICK.fig7_mu_g[0] == 0.05 and R.QUICK.fig7_mu_g[-1] == 0.5
+
+    def block(mu, v_ini):
+        return max(v_ini + g * (np.sin(theta) - mu * np.cos(theta)) * t_mid, 0.0)
+
     for v_ini in (0, 1):
         pts = []
         for mu in R.QUICK.fig7_mu_g:
@@ -116,6 +134,8 @@ def test_higher_ground_friction_is_not_faster(quick):
             pts.append((mu, R.recording_mean_velocity(ds)))
         v = np.array([p[1] for p in sorted(pts)])
         assert np.all(np.diff(v) <= 0.05 * np.abs(v[:-1]) + 0.05), (v_ini, pts)
+        assert v[-1] < R.V_STOPPED, (v_ini, pts)
+        assert v[0] - v[-1] > 0.5 * (block(0.05, v_ini) - block(0.5, v_ini)), (v_ini, pts)
 
 
 @slow
