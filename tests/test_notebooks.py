@@ -1,12 +1,16 @@
 """The inversion notebooks execute headless (quick mode, SNOWJAX_NOTEBOOK_QUICK=1) and show
 figures."""
 
-import os
+import json
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
+
+from snowjax.io import read_dataset
+from snowjax.sweep import DONE
 
 NOTEBOOKS = Path(__file__).parent.parent / "notebooks"
 
@@ -23,4 +27,12 @@ def test_notebook_executes_and_shows_a_figure(name, tmp_path, monkeypatch):
     assert any("image/png" in o.get("data", {}) for o in outputs)
     produced = {p.suffix for p in tmp_path.iterdir()}
     assert ".nc" in produced and ".png" in produced
-    assert os.environ["SNOWJAX_NOTEBOOK_QUICK"] == "1"
+    # the kernel saw the quick settings (the notebooks' TEST branch) and finished its run
+    (nc,) = tmp_path.glob("*.nc")
+    ds = read_dataset(nc)
+    if name == "sweep.ipynb":
+        assert json.loads(ds.attrs["snowjax_spec"])["t_max"] == 0.2
+        assert set(np.asarray(ds["status"]).ravel().astype(str)) <= set(DONE)
+    else:
+        assert json.loads(ds.attrs["snowjax_fit"])["max_iter"] == 2
+        assert ds.attrs["status"] == "complete" and np.isfinite(float(ds["fit_loss"]))
