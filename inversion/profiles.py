@@ -311,7 +311,7 @@ class VelocityProfile:
         import xarray as xr
 
         attrs: dict[str, Any] = {
-            "Conventions": "CF-1.8",
+            "Conventions": "CF-1.10",
             "title": f"velocity profile {self.name}".strip(),
             "history": f"written by inversion.profiles (snowjax {_package_version()})",
             "schema": SCHEMA,
@@ -337,7 +337,8 @@ class VelocityProfile:
                 "height": (
                     "height",
                     np.array(self.height),
-                    {"units": "m", "long_name": "height above ground", "positive": "up"},
+                    {"units": "m", "long_name": "height above ground", "positive": "up",
+                     "standard_name": "height", "axis": "Z"},
                 )
             },
             attrs=attrs,
@@ -818,7 +819,8 @@ def save_profile(profile: VelocityProfile, path: str | Path) -> Path:
     if suffix == ".csv":
         path.write_text(to_csv_text(profile), encoding="utf-8")
     else:
-        profile.to_dataset().to_netcdf(path)
+        ds = profile.to_dataset()
+        ds.to_netcdf(path, encoding={name: {"_FillValue": None} for name in ds.coords})
     return path
 
 

@@ -52,3 +52,10 @@ def test_the_checker_finds_what_it_is_asked_to(tmp_path):
                attrs={"Conventions": "CF-1.10"}).to_netcdf(bad)
     errors = " ".join(cf_errors(bad, tmp_path))
     assert "_FillValue" in errors and "standard_name='time'" in errors
+
+
+def test_a_profile_file_is_cf_clean(tmp_path):
+    from inversion.profiles import load_default, save_profile
+
+    out = save_profile(load_default("front"), tmp_path / "front.nc")
+    assert cf_errors(out, tmp_path) == []

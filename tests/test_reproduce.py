@@ -136,7 +136,7 @@ def test_higher_ground_friction_is_not_faster(quick):
             pts.append((mu, A.recording_mean_velocity(ds)))
         v = np.array([p[1] for p in sorted(pts)])
         assert np.all(np.diff(v) <= 0.05 * np.abs(v[:-1]) + 0.05), (v_ini, pts)
-        assert v[-1] < R.V_STOPPED, (v_ini, pts)
+        assert v[-1] < A.V_STOPPED, (v_ini, pts)
         assert v[0] - v[-1] > 0.5 * (block(0.05, v_ini) - block(0.5, v_ini)), (v_ini, pts)
 
 
