@@ -299,29 +299,47 @@ def test_points_run_only_the_listed_members_and_warm_starts_come_from_the_neares
         sweep_mod.run_sweep(sw, column=column, warm_start=True, scheduler="tcp://127.0.0.1:1")
 
 
-def test_dask_cluster_of_two_worker_processes_gives_the_in_process_dataset(column, tmp_path):
+def test_dask_cluster_of_two_worker_processes_gives_the_in_process_dataset(tmp_path):
     """Batches as tasks on a local Dask cluster (two worker processes on loopback); the merged
-    file equals the in-process one (same batches on one device each: bit-for-bit)."""
+    file equals the in-process one (same batches on one device each: bit-for-bit). The cluster
+    runs in a child process, so no Dask thread outlives it inside the test session."""
     import xarray as xr
-    from distributed import LocalCluster
 
     from snowjax.io import read_dataset
 
-    base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
-    sw = SweepSpec((0.3, 3.0), (1.0, 0.3), (0.3,), base=base, batch_size=2)
-    local = sweep_mod.run_sweep(sw, column=column, devices=jax.devices()[:1],
-                                out=tmp_path / "local.nc")
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
-        remote = sweep_mod.run_sweep(sw, column=column, scheduler=cluster.scheduler_address,
-                                     out=tmp_path / "dask.nc")
-    assert remote.attrs["scheduler"] == "dask" and local.attrs["scheduler"] == "in-process"
-    assert all(s == "not-steady" for s in remote["status"].values.ravel())
+    code = textwrap.dedent(f"""
+        import dataclasses, jax
+        jax.config.update("jax_enable_x64", True)
+        from distributed import LocalCluster
+        import snowjax.sweep as sweep_mod
+        from tests.test_sweep import BASE, CFG, lattice_column
+        column = lattice_column(CFG)
+        base = dataclasses.replace(BASE, t_min=0.01, t_max=0.01, record_duration=0.01)
+        sw = sweep_mod.SweepSpec((0.3, 3.0), (1.0, 0.3), (0.3,), base=base, batch_size=2)
+        local = sweep_mod.run_sweep(sw, column=column, devices=jax.devices()[:1],
+                                    out={str(tmp_path / "local.nc")!r})
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster:
+            remote = sweep_mod.run_sweep(sw, column=column, scheduler=cluster.scheduler_address,
+                                         out={str(tmp_path / "dask.nc")!r})
+        print(local.attrs["scheduler"], remote.attrs["scheduler"],
+              *remote["status"].values.ravel())
+        try:
+            sweep_mod.run_sweep(sw, column=column, scheduler="tcp://127.0.0.1:9")
+        except ValueError as e:
+            print("refused:", e)
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=900, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    words = out.stdout.split()
+    assert words[:2] == ["in-process", "dask"]
+    assert words[2:6] == ["not-steady"] * 4
+    assert "cannot reach the Dask scheduler" in out.stdout.split("refused:")[1]
     a, b = read_dataset(tmp_path / "local.nc"), read_dataset(tmp_path / "dask.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
     assert a["final_bond_count"].std() > 1.0  # four different members, not one copied
-    with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
-        sweep_mod.run_sweep(sw, column=column, scheduler="tcp://127.0.0.1:9")
 
 
 def test_importing_the_command_line_leaves_the_device_count_to_cpu_devices():
