@@ -432,13 +432,13 @@ def _read_csv_raw(path: Path, columns: Sequence[str] | None):
             else:
                 last_key = None  # a free comment
             continue
-        fields = next(csv.reader([line]))
         if mapped is None:
+            fields = next(csv.reader([line]))
             if columns is not None:
                 mapped = _map_columns(list(columns), f"{path}: columns={list(columns)!r}")
                 header_names = list(columns)
                 if all(_is_number(f) for f in fields):
-                    rows.append((lineno, fields))  # headerless: this is data
+                    rows.append((lineno, line))  # headerless: this is data
                 continue  # a header line, replaced by `columns`
             if all(_is_number(f) for f in fields):
                 raise ProfileError(
@@ -451,30 +451,46 @@ def _read_csv_raw(path: Path, columns: Sequence[str] | None):
             mapped = _map_columns(fields, f"{path}, line {lineno} (header)")
             header_names = [f.strip() for f in fields]
             continue
-        rows.append((lineno, fields))
+        rows.append((lineno, line))
     if mapped is None:
         raise ProfileError(
             f"{path}: empty profile (no header and no data rows); expected the header "
             f"'{','.join(CSV_COLUMNS)}' followed by one row per height"
         )
-    values = {c: np.empty(len(rows)) for c in mapped}
-    for r, (lineno, fields) in enumerate(rows):
+    table = _parse_rows(path, rows, mapped, header_names or mapped)
+    values = {c: table[:, k] for k, c in enumerate(mapped)}
+    lines = np.array([lineno for lineno, _ in rows], dtype=int)
+    return meta, mapped, values, lines
+
+
+def _parse_rows(path: Path, rows: list[tuple[int, str]], mapped: list[str],
+                names: Sequence[str]) -> np.ndarray:
+    """The data rows as a [rows, columns] float table, parsed by ``numpy.loadtxt``; a row that
+    numpy refuses is found again line by line, so the error names its line and column."""
+    if not rows:
+        return np.empty((0, len(mapped)))
+    try:
+        table = np.loadtxt([line for _, line in rows], delimiter=",", quotechar='"',
+                           ndmin=2, dtype=float)
+    except ValueError:
+        table = None
+    if table is not None and table.shape[1] == len(mapped):
+        return table
+    for lineno, line in rows:
+        fields = next(csv.reader([line]))
         if len(fields) != len(mapped):
             raise ProfileError(
                 f"{path}, line {lineno}: {len(fields)} comma-separated field(s), expected "
-                f"{len(mapped)} ({', '.join(header_names or mapped)})"
+                f"{len(mapped)} ({', '.join(names)})"
             )
-        for c, name, text in zip(mapped, header_names or mapped, fields, strict=True):
-            try:
-                values[c][r] = float(text)
-            except ValueError:
+        for name, text in zip(names, fields, strict=True):
+            if not _is_number(text):
                 raise ProfileError(
                     f"{path}, line {lineno}: non-numeric value {text.strip()!r} in column "
                     f"{name!r}; values must be decimal numbers (m for heights, m/s for "
                     "velocities)"
-                ) from None
-    lines = np.array([lineno for lineno, _ in rows], dtype=int)
-    return meta, mapped, values, lines
+                )
+    raise ProfileError(f"{path}: numpy cannot read the data rows as a table of numbers")
 
 
 def _parse_float_meta(meta: Mapping[str, tuple[str, int]], key: str, path: Path) -> float | None:
