@@ -1,17 +1,18 @@
-"""How long does backpropagation through the flow stay meaningful? jax.grad of the mean
-downslope velocity after a horizon T, against central finite differences with a small step
-(the same trajectory's derivative) and with larger steps (the slope of the objective smoothed
-over the parameter scale that matters for a fit).
+"""How many steps does automatic differentiation through the flow agree with finite differences?
 
-    python benchmarks/gradient_horizon.py [--length 0.96 --height 0.8] [--horizons 0.01,...]
-        [--rule smooth|exact] [--width 0.05] [--dp-mode 2]
+    python benchmarks/gradient_horizon.py [--scenario 1] [--parameter mu_g]
+        [--rules exact,smooth_w0.2,smooth_w0.05] [--max-steps 5120] [--length 0.96 --height 0.8]
 
-Set-up: a packed column (build_column, seed 0), smooth rule w = 0.05, fp64, (eta_a, eta_f,
-mu_g) = (1, 1, 0.5), started at V_ini = 1 m/s and flowed for --spinup s; then T more seconds,
-differentiated with respect to mu_g (scan with jax.checkpoint per step: memory ~ one state per
-step of the horizon plus one step's intermediates). Prints one JSON line per horizon with the AD
-gradient, finite differences at relative steps 1e-6 (tangent), 1e-2 and 1e-1 (smoothed), and
-|AD - FD| / |FD|.
+A packed column (seed 0, fp64) at the scenario's (eta_a, eta_f, mu_g) and start, flowed for
+``--spinup`` s with each rule; then the mean downslope velocity after n more steps, for n on a
+doubling grid from 10 to ``--max-steps``. At each n: the forward-mode derivative (``jax.jvp``,
+the same number ``jax.grad`` gives, memory flat in n) against the central finite difference of
+the same simulation with relative step 1e-6. The horizon is the largest n up to which every grid
+point agrees within 10 %. One JSON line per (rule, n), then the summary line::
+
+    {"horizon_steps": {"exact": N, "smooth_w0.05": N, ...}, "parameter": "mu_g", "system": "..."}
+
+Results and their reading: docs/RESULTS.md, "Gradient horizon".
 """
 
 from __future__ import annotations
@@ -20,69 +21,101 @@ import argparse
 import json
 import time
 
+PARAMETERS = ("eta_a", "eta_f", "mu_g")
+
+
+def rule_of(name: str) -> tuple[str, float]:
+    """("exact", 0) or ("smooth", w) from "exact" / "smooth_w0.05"."""
+    if name == "exact":
+        return "exact", 0.0
+    if name.startswith("smooth_w"):
+        return "smooth", float(name[len("smooth_w"):])
+    raise SystemExit(f"unknown rule {name!r}; use exact or smooth_w<width>, e.g. smooth_w0.05")
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", type=int, default=1)
+    ap.add_argument("--parameter", default="mu_g", choices=PARAMETERS)
+    ap.add_argument("--rules", default="exact,smooth_w0.2,smooth_w0.1,smooth_w0.05")
+    ap.add_argument("--max-steps", type=int, default=5120)
     ap.add_argument("--length", type=float, default=0.96)
     ap.add_argument("--height", type=float, default=0.8)
-    ap.add_argument("--spinup", type=float, default=0.5)
-    ap.add_argument("--horizons", default="0.01,0.03,0.1,0.3,1.0",
-                    help="seconds; 0.0001,0.001,0.003 = 1, 10, 30 steps")
-    ap.add_argument("--rule", default="smooth", choices=["smooth", "exact"])
-    ap.add_argument("--width", type=float, default=0.05)
-    ap.add_argument("--dp-mode", type=int, default=2)
+    ap.add_argument("--spinup", type=float, default=0.5, help="s of flow before the horizons")
+    ap.add_argument("--tolerance", type=float, default=0.1)
     a = ap.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import numpy as np
 
+    from snowjax.engine import BatchEngine, member_params
     from snowjax.params import Config
     from snowjax.run import RunSpec
-    from snowjax.setup import Start, build_column
+    from snowjax.scenarios import get_scenario
+    from snowjax.setup import build_column
     from snowjax.step import simulator
-    from snowjax.sweep import BatchEngine, member_params
 
-    cfg = Config(length=a.length, height=a.height, dtype="float64", dp_mode=a.dp_mode)
-    spec = RunSpec(config=cfg, rule=a.rule, width=a.width, start=Start(v_ini=1.0))
+    sc = get_scenario(a.scenario)
+    cfg = Config(length=a.length, height=a.height, dtype="float64")
     col = build_column(cfg, 0)
-    eng = BatchEngine(col, spec, devices=jax.devices()[:1])
-    sim = simulator(col.system, cfg, eng.rule)
     system = col.system
-    p0 = member_params(spec.params.astype(jnp.float64), 1.0, 1.0, 0.5, eng.sigma_ref, cfg.r_mean)
-    n_spin = int(round(a.spinup / cfg.dt))
-    st = jax.jit(lambda s: jax.lax.fori_loop(0, n_spin, lambda k, s: sim.step_fn(s, p0), s))(
-        eng.start)
-    m = jnp.where(system.mobile, system.mass, 0.0)
+    mass = jnp.where(system.mobile, system.mass, 0.0)
+    theta0 = jnp.asarray([sc.eta_a, sc.eta_f, sc.ground_friction], jnp.float64)
+    k = PARAMETERS.index(a.parameter)
+    direction = jnp.zeros(3, jnp.float64).at[k].set(1.0)
+    h = 1e-6 * float(theta0[k])
+    label = (f"packed column {a.length} x {a.height} m, {col.n_mobile} disks, fp64, scenario "
+             f"{a.scenario} (eta_a, eta_f, mu_g) = ({sc.eta_a}, {sc.eta_f}, "
+             f"{sc.ground_friction}), {a.spinup} s of flow first")
+    grid = []
+    n = 10
+    while n <= a.max_steps:
+        grid.append(n)
+        n *= 2
+    horizons = {}
+    for name in a.rules.split(","):
+        rule, width = rule_of(name)
+        spec = RunSpec(config=cfg, rule=rule, width=width or 0.05, start=sc.start)
+        eng = BatchEngine(col, spec, devices=jax.devices()[:1])
+        sim = simulator(system, cfg, eng.rule)
 
-    def make(n_steps):
-        def obs(mu_g):
-            p = member_params(spec.params.astype(jnp.float64), 1.0, 1.0, mu_g, eng.sigma_ref,
-                              cfg.r_mean)
-            body = jax.checkpoint(lambda s, _: (sim.step_fn(s, p), None))
-            s, _ = jax.lax.scan(body, st, None, length=n_steps)
-            return jnp.sum(m * s.velocity[:, 0]) / jnp.sum(m)
+        def params(theta, spec=spec, eng=eng):
+            return member_params(spec.params.astype(jnp.float64), theta[0], theta[1], theta[2],
+                                 eng.sigma_ref, cfg.r_mean)
 
-        return jax.jit(obs), jax.jit(jax.grad(obs))
+        spin = int(round(a.spinup / cfg.dt))
+        p0 = params(theta0)
+        start = jax.jit(lambda s, sim=sim, p0=p0, spin=spin: jax.lax.fori_loop(
+            0, spin, lambda _, s: sim.step_fn(s, p0), s))(eng.start)
 
-    for t in (float(x) for x in a.horizons.split(",")):
-        n = int(round(t / cfg.dt))
-        f, g = make(n)
-        t0 = time.perf_counter()
-        ad = float(g(0.5))
-        wall = time.perf_counter() - t0
-        fd = {}
-        for rel in (1e-6, 1e-2, 1e-1):
-            h = 0.5 * rel
-            fd[str(rel)] = (float(f(0.5 + h)) - float(f(0.5 - h))) / (2 * h)
-        line = {"horizon_s": t, "steps": n, "ad": ad, "fd": fd,
-                "rel_err_vs_tangent_fd": abs(ad - fd["1e-06"]) / max(abs(fd["1e-06"]), 1e-30),
-                "rel_err_vs_smoothed_fd_0.1": abs(ad - fd["0.1"]) / max(abs(fd["0.1"]), 1e-30),
-                "grad_wall_s": round(wall, 1), "particles": int(col.n_mobile),
-                "rule": a.rule, "width": a.width, "dp_mode": a.dp_mode}
-        print(json.dumps(line), flush=True)
-    del np
+        def velocity(theta, n, sim=sim, start=start, params=params):
+            p = params(theta)
+            s = jax.lax.fori_loop(0, n, lambda _, s: sim.step_fn(s, p), start)
+            return jnp.sum(mass * s.velocity[:, 0]) / jnp.sum(mass), s.error
+
+        value = jax.jit(velocity)  # n traced: a while loop, one compile
+        tangent = jax.jit(lambda t, n, velocity=velocity: jax.jvp(
+            lambda x: velocity(x, n)[0], (t,), (direction,))[1])
+        tangent(theta0, 1), value(theta0, 1)  # compile once
+        horizon, broken = 0, False
+        for n in grid:
+            t0 = time.perf_counter()
+            ad = float(tangent(theta0, n))
+            wall = time.perf_counter() - t0
+            (vp, ep), (vm, em) = value(theta0 + h * direction, n), value(theta0 - h * direction, n)
+            fd = (float(vp) - float(vm)) / (2 * h)
+            err = abs(ad - fd) / max(abs(fd), 1e-12)
+            ok = err <= a.tolerance and int(ep) == 0 and int(em) == 0
+            broken = broken or not ok
+            if not broken:
+                horizon = n
+            print(json.dumps({"rule": name, "steps": n, "ad": ad, "fd": fd, "rel_err": err,
+                              "jvp_wall_s": round(wall, 2), "parameter": a.parameter}),
+                  flush=True)
+        horizons[name] = horizon
+    print(json.dumps({"horizon_steps": horizons, "parameter": a.parameter, "system": label,
+                      "max_steps": a.max_steps, "tolerance": a.tolerance}))
 
 
 if __name__ == "__main__":

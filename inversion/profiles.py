@@ -36,6 +36,7 @@ __all__ = [
     "ProfileError",
     "VelocityProfile",
     "from_dataset",
+    "from_simulation",
     "load_default",
     "load_profile",
     "save_profile",
@@ -701,6 +702,60 @@ def from_dataset(ds, *, path: str | Path = "<dataset>") -> VelocityProfile:
     )
 
 
+def from_simulation(ds, *, path: str | Path = "<dataset>", log=print) -> VelocityProfile:
+    """A twin target: the velocity profile of a ``snowjax run`` file, or of a ``snowjax sweep``
+    file with one member. Bins without a finite velocity and a positive spread (empty ones)
+    are dropped with a log line; the dense-layer height is the file's flow height; the
+    provenance says it is a simulation, and its parameters are kept as ``truth_*`` metadata.
+
+    Example::
+
+        prof = from_simulation(read_dataset("truth.nc"), path="truth.nc")
+    """
+    path = Path(path)
+    if "velocity" not in ds.variables or "height" not in ds.coords:
+        raise ProfileError(f"{path}: a snowjax file without a velocity profile (no 'velocity' "
+                           "on 'height'); was the run long enough to record one?")
+    sweep = "snowjax_sweep" in ds.attrs
+    if sweep:
+        many = {d: int(n) for d, n in ds["velocity"].sizes.items() if d != "height" and n != 1}
+        if many:
+            raise ProfileError(
+                f"{path}: a sweep file with {int(np.prod(list(many.values())))} members "
+                f"({', '.join(f'{d}: {n}' for d, n in many.items())}); fit one member: select "
+                "it with xarray (ds.sel(eta_a=..., eta_f=..., mu_g=...)) or run it alone")
+        ds = ds.squeeze([d for d in ("eta_a", "eta_f", "mu_g") if d in ds.dims])
+        truth = {k: float(ds[k]) for k in ("eta_a", "eta_f", "mu_g")}
+        flow_height = float(ds["flow_height"]) if "flow_height" in ds.variables else None
+    else:
+        truth = {k: float(ds.attrs[k]) for k in ("eta_a", "eta_f", "mu_g") if k in ds.attrs}
+        flow_height = ds.attrs.get("flow_height_m")
+    height = np.asarray(ds["height"].values, dtype=np.float64)
+    velocity = np.asarray(ds["velocity"].values, dtype=np.float64)
+    std = np.asarray(ds["velocity_std"].values, dtype=np.float64)
+    keep = np.isfinite(velocity) & np.isfinite(std) & (std > 0)
+    if not keep.all():
+        dropped = height[~keep]
+        log(f"{path}: dropped {dropped.size} empty bin(s) of {height.size} (no finite velocity "
+            f"or no spread), at heights {', '.join(f'{h:.3g}' for h in dropped[:6])}"
+            f"{' ...' if dropped.size > 6 else ''} m")
+    kind = "sweep member" if sweep else "run"
+    params = ", ".join(f"{k} = {v:g}" for k, v in truth.items())
+    meta = {
+        "name": path.stem, "avalanche": "simulation (twin target)",
+        "source": f"snowjax {kind} file {path.name}",
+        "method": "simulated: time-averaged profile of a snowjax simulation; velocity_std is "
+                  "its spread over x and time",
+        "licence": "", "provenance": f"simulation, not field data: snowjax "
+                                     f"{ds.attrs.get('snowjax_version', '?')}, {params}",
+    }
+    dense = None if flow_height is None or not np.isfinite(float(flow_height)) \
+        else float(flow_height)
+    return _build(path, height[keep], velocity[keep], std[keep], meta, None, dense,
+                  [(f"truth_{k}", f"{v!r}") for k, v in truth.items()],
+                  lambda i: f"height {float(height[keep][i])!r} m", False)
+
+
 def _suffix(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix not in _SUFFIXES:
@@ -771,7 +826,10 @@ def load_profile(
             ds = ds.load()
     except (OSError, ValueError) as err:
         raise ProfileError(f"{path}: cannot read as netCDF: {err}") from None
-    prof = from_dataset(ds, path=path)
+    if "snowjax_spec" in ds.attrs:  # a run or sweep file: a twin target
+        prof = from_simulation(ds, path=path)
+    else:
+        prof = from_dataset(ds, path=path)
     text_meta = {k: getattr(prof, k) for k in _TEXT_KEYS if getattr(prof, k)}
     text_meta, win, dense = _merge_overrides(
         path, text_meta, prof.window, prof.dense_height_m, overrides

@@ -232,11 +232,14 @@ def _outputs(kin: _Kinematics, ld: _Loads, a: PairEnd, b: PairEnd, valid, dtype)
     arm_i = a.radius - 0.5 * overlap
     arm_j = b.radius - 0.5 * overlap
     kept, bond = ld.kept, ld.bond
-    # Forces applied now: the surviving fraction of the beam. The stored beam load is rescaled
-    # so that a newly formed fraction starts from zero load.
+    # Forces applied now: the surviving fraction of the beam, each part at the stored load.
+    # The stored load is the load of the part that carries it: it is kept while any part
+    # survives and reset only when the bond has broken whole (kept = 0), so a bond that forms
+    # after a complete break starts unloaded. The rule's states 0 and 1 give PFC's update; a
+    # kept / new rescaling instead makes the smooth rule's tangent grow by ~1/w per step
+    # (docs/MODEL.md section 4, docs/RESULTS.md "Gradient horizon").
     fb_n_now, fb_s_now, m_b_now = kept * ld.fb_n, kept * ld.fb_s, kept * ld.m_b
-    live = bond > 0.0  # i.e. > BOND_FLOOR: kept / bond stays finite, and so do its derivatives
-    scale = jnp.where(live, kept / jnp.where(live, bond, 1.0), 0.0)
+    scale = (kept > 0.0).astype(kept.dtype)
     new_history = ContactHistory(
         shear=ld.fs_spring,
         bond=bond.astype(dtype),

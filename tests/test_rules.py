@@ -154,21 +154,30 @@ def test_bond_state_over_a_press_and_pull_history_converges_linearly_in_width():
     i_break = int(np.argmax((np.arange(b_exact.size) > i_form) & (b_exact == 0)))
     assert sig_exact[i_break] >= SIGMA_B > sig_exact[i_break - 1]
     step = U * HIST_CFG.dt
-    # predicted L1 error in displacement units: 2 w ln2 (delta_a + d_b), the two transitions
-    # measured in the variable that the ratio is linear in (overlap for formation, beam
-    # extension for breakage): delta_a = F_a / k_n, d_b = sigma_b A_b / (k_b A_b)
+    # Predicted L1 error in displacement units, each transition measured in the variable that
+    # its ratio is linear in (overlap for formation, beam extension for breakage), with
+    # d_a = F_a / k_n and d_b = sigma_b A_b / (k_b A_b):
+    # - formation: the logistic against the step, 2 w ln2 d_a;
+    # - breakage: the stored load is carried from the first step the state exceeds
+    #   BOND_FLOOR, at F_c / F_a = 1 - w ln((1 - floor) / floor), so the beam holds
+    #   D = w ln((1 - floor) / floor) d_a more compression than the exact bond and breaks D
+    #   later; a logistic of scale c = w d_b shifted by D differs from the step by
+    #   D + 2 c ln(1 + exp(-D / c)).
     d_a = F_A / k_n
     d_b = SIGMA_B * 2 * R / 1.0e6
+    floor_logit = math.log((1.0 - BOND_FLOOR) / BOND_FLOOR)
     errs = []
     for w in WIDTHS:
         b = np.asarray(_kinematic_scan(HIST_CFG, SmoothRule(w), gaps, speeds, zero_history(), p)[0])
         assert np.all((b >= 0) & (b <= 1))
         err = np.sum(np.abs(b - b_exact)) * step
         errs.append(err)
-        np.testing.assert_allclose(err, 2 * w * LN2 * (d_a + d_b), rtol=0.15)
+        shift, c = w * floor_logit * d_a, w * d_b
+        predicted = 2 * w * LN2 * d_a + shift + 2 * c * math.log1p(math.exp(-shift / c))
+        np.testing.assert_allclose(err, predicted, rtol=0.1 if w < 0.05 else 0.15)
         # away from the thresholds (more than 8 widths) the states agree to exp(-8)
         far = (np.abs(fn / F_A - 1) > 8 * w) | (fn <= 0)
-        far &= np.abs(np.arange(b.size) - i_break) * step > 8 * w * d_b
+        far &= np.abs((np.arange(b.size) - i_break) * step - shift) > 8 * w * d_b
         assert np.max(np.abs(b - b_exact)[far]) < 2 * math.exp(-8)
     errs = np.array(errs)
     np.testing.assert_allclose(errs[:-1] / errs[1:], 2.0, rtol=0.12)
@@ -338,11 +347,11 @@ def _lattice_flow():
     return cfg, system, position, vel
 
 
-@pytest.fixture(scope="module")
-def bonded_flow():
+def _bonded_flow(width, steps):
+    """jit(observe): theta = (eta_a, eta_f, mu_g) -> ([mean downslope velocity, bond count]
+    after ``steps`` steps of the bonded block, error), and the initial bond count."""
     cfg, system, position, vel = _lattice_flow()
-    rule = SmoothRule(0.2)
-    sim = simulator(system, cfg, rule)
+    sim = simulator(system, cfg, SmoothRule(width))
     st = sim.init_fn(position, vel)
     st = bond_all_contacts(st, system, cfg.length)
     mass = float(jnp.sum(jnp.where(system.mobile, system.mass, 0.0)))
@@ -354,7 +363,7 @@ def bonded_flow():
         p = Params().astype(F64)._replace(bond_force=f_a, bond_strength=sigma_b,
                                           ground_friction=mu_g)
         body = jax.checkpoint(lambda s, _: (sim.step_fn(s, p), None))
-        s, _ = jax.lax.scan(body, st, None, length=GRAD_STEPS)
+        s, _ = jax.lax.scan(body, st, None, length=steps)
         m = jnp.where(system.mobile, system.mass, 0.0)
         vmean = jnp.sum(m * s.velocity[:, 0]) / jnp.sum(m)
         n = s.position.shape[0]
@@ -365,6 +374,21 @@ def bonded_flow():
                                                     st.pair_history.bond, 0.0)))
 
 
+def _central_differences(f, theta, rel):
+    """[outputs, 3] central differences of f (a 1-D array function) with relative steps."""
+    cols = []
+    for k in range(theta.size):
+        h = rel * float(theta[k])
+        e = jnp.zeros(theta.size, F64).at[k].set(h)
+        cols.append((np.asarray(f(theta + e)) - np.asarray(f(theta - e))) / (2 * h))
+    return np.stack(cols, -1)
+
+
+@pytest.fixture(scope="module")
+def bonded_flow():
+    return _bonded_flow(0.2, GRAD_STEPS)
+
+
 def test_gradients_wrt_eta_a_eta_f_mu_g_match_central_differences(bonded_flow):
     observe, bonds0 = bonded_flow
     theta = jnp.asarray([1.0, 1.0, 0.5], F64)
@@ -373,13 +397,25 @@ def test_gradients_wrt_eta_a_eta_f_mu_g_match_central_differences(bonded_flow):
     assert bonds0 > 150
     jac = np.asarray(jax.jit(jax.jacrev(lambda t: observe(t)[0]))(theta))  # [2 obs, 3 params]
     assert np.all(np.isfinite(jac))
-    fd = np.zeros_like(jac)
-    for k in range(3):
-        h = 1e-5 * float(theta[k])
-        e = jnp.zeros(3, F64).at[k].set(h)
-        fd[:, k] = (np.asarray(observe(theta + e)[0]) - np.asarray(observe(theta - e)[0])) / (2 * h)
+    fd = _central_differences(lambda t: observe(t)[0], theta, 1e-5)
     # physics: ground friction slows the block at ~ g cos(theta) per unit mu_g (0.01 s: 0.09
     # m/s); aggregation (larger eta_a, smaller F_a) makes more bond state; eta_f changes it
     assert -0.15 < jac[0, 2] < -0.05
     assert jac[1, 0] > 1.0 and abs(jac[1, 1]) > 0.05
     np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=1e-6 * np.abs(jac).max())
+
+
+def test_gradients_through_1000_steps_of_breaking_and_forming_bonds_match_differences():
+    """The smooth rule at w = 0.05 over 1000 steps (0.1 s) of the sliding bonded block, with
+    bonds breaking and forming throughout: jax.grad of the mean velocity equals the central
+    difference in each of eta_a, eta_f and mu_g. (With the former kept / new rescaling of the
+    stored beam load, the gradient here was 1e86 against differences of order 1.)"""
+    observe, bonds0 = _bonded_flow(0.05, 1000)
+    theta = jnp.asarray([1.0, 1.0, 0.5], F64)
+    obs, err = observe(theta)
+    assert int(err) == 0
+    assert abs(float(obs[1]) - bonds0) > 10.0  # bonds did break or form: the rule is exercised
+    grad = np.asarray(jax.jit(jax.grad(lambda t: observe(t)[0][0]))(theta))
+    assert np.all(np.isfinite(grad)) and grad[2] < 0.0  # ground friction slows the block
+    fd = _central_differences(lambda t: observe(t)[0][:1], theta, 1e-6)[0]
+    np.testing.assert_allclose(grad, fd, rtol=1e-3)
