@@ -95,13 +95,15 @@ class PairTerms(NamedTuple):
 
 
 def pair_interactions(position, velocity, omega, history: ContactHistory, pairs, system: System,
-                      params: Params, config: Config, rule, displacement) -> PairResult:
+                      params: Params, config: Config, rule, displacement,
+                      step=None) -> PairResult:
     """Evaluate every pair slot of a pair list and advance its history by one time step.
 
     Args:
       position [N,2] m, velocity [N,2] m s-1, omega [N] rad s-1: disks at time t (velocities at
         t - dt/2, leapfrog). history: ContactHistory [C]. pairs [2, C] int (index N = empty).
-      rule: a bond rule (:mod:`snowjax.rules`).
+      rule: a bond rule (:mod:`snowjax.rules`). step: the step index [] int, for
+        ``Config.formation_interval`` (None: formation is checked).
     """
     n = position.shape[0]
     i, j = pairs[0], pairs[1]
@@ -113,14 +115,14 @@ def pair_interactions(position, velocity, omega, history: ContactHistory, pairs,
 
     branch = displacement(position[ic], position[jc])
     t = pair_law(branch[:, 0], branch[:, 1], end(ic), end(jc), i < n, history, params, config,
-                 rule)
+                 rule, step=step)
     return PairResult(t.history, jnp.stack([t.fx, t.fy], axis=-1), t.torque_i, t.torque_j, branch,
                       t.touching, t.active, t.normal_force, t.shear_force, t.sliding, t.overlap,
                       t.sigma, t.tau, t.overlap_ratio)
 
 
 def pair_law(bx, by, a: PairEnd, b: PairEnd, valid, history: ContactHistory, params: Params,
-             config: Config, rule, stage=None) -> PairTerms:
+             config: Config, rule, stage=None, step=None) -> PairTerms:
     """The contact and bond law of a batch of pairs (i, j), elementwise over any shape.
 
     Args:
@@ -130,11 +132,12 @@ def pair_law(bx, by, a: PairEnd, b: PairEnd, valid, history: ContactHistory, par
       stage: optional ``stage(fn, *operands) -> fn(*operands)`` that runs the law's first two
         stages (kinematics, loads); the table step passes one that computes each stage into
         buffers (see ``snowjax.step``). Values are unchanged.
+      step: the step index [] int (``Config.formation_interval``; None: formation is checked).
     """
     run = stage or (lambda fn, *args: fn(*args))
     kin = run(_kinematics, bx, by, a, b)
-    loads = run(functools.partial(_loads, config=config, rule=rule), kin, a, b, valid, history,
-                params)
+    loads = run(functools.partial(_loads, config=config, rule=rule, step=step), kin, a, b, valid,
+                history, params)
     return _outputs(kin, loads, a, b, valid, bx.dtype)
 
 
@@ -174,7 +177,7 @@ def _kinematics(bx, by, a: PairEnd, b: PairEnd) -> _Kinematics:
 
 
 def _loads(kin: _Kinematics, a: PairEnd, b: PairEnd, valid, history: ContactHistory,
-           params: Params, config: Config, rule) -> _Loads:
+           params: Params, config: Config, rule, step=None) -> _Loads:
     dt = config.dt
     r_i, r_j = a.radius, b.radius
     m_i, m_j = a.mass, b.mass
@@ -188,8 +191,13 @@ def _loads(kin: _Kinematics, a: PairEnd, b: PairEnd, valid, history: ContactHist
         m_c = reduced_mass(m_i, m_j)
     else:  # "ball": the mobile disk's own mass against the fixed ground
         m_c = jnp.where(ground, jnp.where(a.mobile, m_i, m_j), reduced_mass(m_i, m_j))
+    geom = bond_geometry(r_i, r_j, params.bond_youngs_modulus, params.stiffness_ratio)
+    k_n_damp, k_s_damp = k_n, k_s
+    if config.bonded_dashpot == "linear+bond":  # the dashpot also sees the bond's stiffness
+        k_n_damp = k_n + history.bond * geom.k_n
+        k_s_damp = k_s + history.bond * geom.k_s
     fn_spring = jnp.where(touching, normal_spring_force(overlap, k_n), 0.0)
-    fn_damp = -dashpot_coefficient(params.damping_normal, m_c, k_n) * v_n
+    fn_damp = -dashpot_coefficient(params.damping_normal, m_c, k_n_damp) * v_n
     fn = jnp.where(touching, fn_spring + fn_damp, 0.0)
     if config.dp_mode in (1, 3):
         fn = jnp.maximum(fn, 0.0)
@@ -198,16 +206,15 @@ def _loads(kin: _Kinematics, a: PairEnd, b: PairEnd, valid, history: ContactHist
     fs_spring, sliding = coulomb_shear(history.shear, k_s, v_t, dt, mu, fn_spring)
     fs_spring = jnp.where(touching, fs_spring, 0.0)  # the spring resets when the contact opens
     sliding = sliding & touching
-    fs_damp = -dashpot_coefficient(params.damping_shear, m_c, k_s) * v_t
+    fs_damp = -dashpot_coefficient(params.damping_shear, m_c, k_s_damp) * v_t
     if config.dp_mode in (2, 3):
         fs_damp = jnp.where(sliding, 0.0, fs_damp)
     fs = jnp.where(touching, fs_spring + fs_damp, 0.0)
 
     # --- parallel bond ----------------------------------------------------------------------
-    geom = bond_geometry(r_i, r_j, params.bond_youngs_modulus, params.stiffness_ratio)
     fb_n, fb_s, m_b = bond_increment(history.bond_normal, history.bond_shear, history.bond_moment,
                                      geom, v_n, v_t, a.omega, b.omega, dt)
-    sigma, tau = bond_stresses(fb_n, fb_s, m_b, geom)
+    sigma, tau = bond_stresses(fb_n, fb_s, m_b, geom, config.bond_moment_factor)
     sigma_b = params.bond_strength
     tau_b = params.shear_strength_ratio * params.bond_strength
     kept = jnp.minimum(history.bond, rule.survival(sigma, tau, sigma_b, tau_b))
@@ -220,6 +227,10 @@ def _loads(kin: _Kinematics, a: PairEnd, b: PairEnd, valid, history: ContactHist
     # (and trip the lost-bond check at the next rebuild) while carrying no load. The exact rule
     # (states 0 or 1) is unaffected; the dropped contributions are below 1e-6 of a bond.
     kept = jnp.where(kept > BOND_FLOOR, kept, 0.0)
+    if config.bond_formation == "after-breakage":  # the part that broke now cannot re-form now
+        formed = formed * (1.0 - (history.bond - kept))
+    if config.formation_interval > 1 and step is not None:
+        formed = jnp.where(step % config.formation_interval == 0, formed, 0.0)
     formed = jnp.where(formed > BOND_FLOOR, formed, 0.0)
     bond = jnp.maximum(kept, formed)
     return _Loads(fn, fs, fs_spring, sliding, kept, bond, fb_n, fb_s, m_b, sigma, tau)

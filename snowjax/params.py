@@ -103,6 +103,8 @@ class LinearRamp(NamedTuple):
 
 _DP_MODES = (0, 1, 2, 3)
 _GROUND_MASS = ("harmonic", "ball")
+_FORMATION = ("every-step", "after-breakage")
+_BONDED_DASHPOT = ("linear", "linear+bond")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +124,11 @@ class Config:
       dp_mode: PFC dashpot mode 0-3 (default 2: no shear dashpot while sliding; MODEL.md §3).
       ground_damping_mass: "harmonic" (m_c = m_i m_g / (m_i + m_g)) or "ball" (m_c = m_i).
       max_overlap_ratio: overlap / smaller radius that counts as a runaway (MODEL.md §7).
+      The paper's unstated choices (MODEL.md §4), each with today's reading as its default:
+      bond_formation: "every-step", or "after-breakage" (a pair never re-forms in the step it
+        broke); formation_interval: check formation every N steps (1: every step);
+      bond_moment_factor: PFC's moment contribution factor in sigma, in [0, 1];
+      bonded_dashpot: "linear" (k_n, k_s: PFC) or "linear+bond" (plus b kb_n A_b, b kb_s A_b).
     """
 
     length: float = 3.2
@@ -141,6 +148,10 @@ class Config:
     dtype: str = "float32"
     rebuild_safety: float = 0.25
     max_overlap_ratio: float = 1.0
+    bond_formation: str = "every-step"
+    formation_interval: int = 1
+    bond_moment_factor: float = 1.0
+    bonded_dashpot: str = "linear"
 
     def __post_init__(self):
         def positive(name):
@@ -179,6 +190,18 @@ class Config:
             )
         if self.dtype not in ("float32", "float64"):
             raise ParameterError(f"Config.dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.bond_formation not in _FORMATION:
+            raise ParameterError(f"Config.bond_formation must be one of {_FORMATION}, got "
+                                 f"{self.bond_formation!r}")
+        if not (isinstance(self.formation_interval, int) and self.formation_interval >= 1):
+            raise ParameterError("Config.formation_interval must be an integer >= 1 (steps), "
+                                 f"got {self.formation_interval!r}")
+        if not 0.0 <= self.bond_moment_factor <= 1.0:
+            raise ParameterError("Config.bond_moment_factor must be in [0, 1], got "
+                                 f"{self.bond_moment_factor!r}")
+        if self.bonded_dashpot not in _BONDED_DASHPOT:
+            raise ParameterError(f"Config.bonded_dashpot must be one of {_BONDED_DASHPOT}, got "
+                                 f"{self.bonded_dashpot!r}")
         if not 0.0 <= self.rebuild_safety < 1.0:
             raise ParameterError(
                 f"Config.rebuild_safety must be in [0, 1), got {self.rebuild_safety}"

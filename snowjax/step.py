@@ -187,7 +187,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
         return stored(fn(*args), token >= 0)
 
     res = pair_law(bx, by, PairEnd(*lo[2:]), PairEnd(*hi[2:]), nbr < n, state.history, params,
-                   config, rule, stage)
+                   config, rule, stage, step=state.step)
 
     def shares(res):
         return (jnp.where(first, res.fx, -res.fx),  # on the owner

@@ -511,3 +511,40 @@ def test_failed_members_continue_from_a_healthy_member_of_their_start():
     assert not healed["error"].any()
     assert heal_states(states, np.zeros(12), 4) is states
     assert heal_states(states, np.ones(12), 4) is None
+
+
+def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
+    """run -> fit, the twin workflow: the run file's empty bins are dropped with a log line, its
+    flow height is the dense-layer height, and the fit records that its target is a simulation
+    and which parameters made it."""
+    from typer.testing import CliRunner
+
+    from inversion.profiles import from_simulation, load_profile
+    from snowjax.cli import app
+    from snowjax.io import read_dataset
+
+    truth = tmp_path / "truth.nc"
+    cli = CliRunner()
+    res = cli.invoke(app, ["run", "--scenario", "1", "--quick", "--t-max", "0.6", "--out",
+                           str(truth), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    run = read_dataset(truth)
+    empty = ~np.isfinite(run["velocity"].values)
+    assert empty.any()  # the ground bin at least: the file has bins a fit cannot use
+    messages = []
+    prof = from_simulation(run, path=truth, log=messages.append)
+    assert len(messages) == 1 and f"dropped {int(empty.sum())} empty bin" in messages[0]
+    assert prof.height.size == int((~empty).sum()) and np.all(np.isfinite(prof.velocity))
+    assert prof.dense_height_m == pytest.approx(run.attrs["flow_height_m"])
+    assert prof.provenance.startswith("simulation, not field data")
+    assert dict(prof.extra)["truth_mu_g"] == "0.5"
+    res = cli.invoke(app, ["fit", str(truth), "--quick", "--out", str(tmp_path / "fit.nc"),
+                           "--starts", "1,1,0.4", "--max-iter", "1", "--pairs", "1",
+                           "--spinup", "0.2", "--cpu-devices", "0"])
+    assert res.exit_code == 0, res.output
+    assert "dropped" in res.output
+    fitted = read_dataset(tmp_path / "fit.nc")
+    assert fitted.attrs["profile_provenance"].startswith("simulation, not field data")
+    assert fitted.attrs["profile_truth_mu_g"] == "0.5"
+    assert int(fitted.attrs["completed_iterations"]) == 1
+    assert load_profile(truth).height.size == prof.height.size  # the loader takes the same path

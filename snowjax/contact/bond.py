@@ -6,7 +6,8 @@ History (per contact, from zero at formation, incremental):
   Fb_n -= kb_n A_b du_n   (du_n = v_n dt, opening positive; Fb_n > 0 is compression)
   Fb_s -= kb_s A_b du_s
   M_b  -= kb_n I_b (omega_i - omega_j) dt     (moment acting on disk i; -M_b acts on j)
-Stresses: sigma = -Fb_n / A_b + |M_b| R_b / I_b (tension positive), tau = |Fb_s| / A_b.
+Stresses: sigma = -Fb_n / A_b + beta_m |M_b| R_b / I_b (tension positive; beta_m = 1 unless
+Config.bond_moment_factor says otherwise), tau = |Fb_s| / A_b.
 Breakage (exact rule): sigma >= sigma_b or tau >= tau_b = ratio * sigma_b.
 """
 
@@ -41,8 +42,9 @@ def bond_increment(fb_n, fb_s, m_b, geom: BondGeometry, v_n, v_t, omega_i, omega
     return fb_n, fb_s, m_b
 
 
-def bond_stresses(fb_n, fb_s, m_b, geom: BondGeometry):
-    """(sigma, tau) [Pa]: maximum tensile stress (tension positive) and mean shear stress."""
-    sigma = -fb_n / geom.area + jnp.abs(m_b) * geom.radius / geom.inertia
+def bond_stresses(fb_n, fb_s, m_b, geom: BondGeometry, moment_factor=1.0):
+    """(sigma, tau) [Pa]: maximum tensile stress (tension positive) and mean shear stress;
+    ``moment_factor`` scales the bending term (PFC's moment contribution factor, 1 by default)."""
+    sigma = -fb_n / geom.area + moment_factor * jnp.abs(m_b) * geom.radius / geom.inertia
     tau = jnp.abs(fb_s) / geom.area
     return sigma, tau

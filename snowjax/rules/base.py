@@ -6,7 +6,8 @@ in two stages evaluated every step::
   kept = min(b, survival(sigma, tau, sigma_b, tau_b))           (fragmentation)
   new  = max(kept, formation(F_c, F_a) * can_bond * touching)   (aggregation)
 
-Stored beam loads are rescaled by kept / new, so a newly formed bond starts unloaded (PFC).
+Stored beam loads are kept while kept > 0 and reset when the bond breaks whole, so a bond
+formed after a break starts unloaded (PFC); why not a kept / new rescaling: docs/MODEL.md §4.
 Implementations: :class:`snowjax.rules.exact.ExactRule` (hard thresholds) and
 :class:`snowjax.rules.smooth.SmoothRule` (logistic; the exact rule is its zero-width limit).
 A rule is a PyTree (NamedTuple), so its width can be traced. Why min / max: docs/MODEL.md §6.
