@@ -8,7 +8,8 @@ A packed column (seed 0, fp64) at the scenario's (eta_a, eta_f, mu_g) and start,
 doubling grid from 10 to ``--max-steps``. At each n: the forward-mode derivative (``jax.jvp``,
 the same number ``jax.grad`` gives, memory flat in n) against the central finite difference of
 the same simulation with relative step 1e-6. The horizon is the largest n up to which every grid
-point agrees within 10 %. One JSON line per (rule, n), then the summary line::
+point agrees within 10 % (or within the difference's round-off, 64 eps |u| / h, where the
+derivative itself is ~0). One JSON line per (rule, n), then the summary line::
 
     {"horizon_steps": {"exact": N, "smooth_w0.05": N, ...}, "parameter": "mu_g", "system": "..."}
 
@@ -48,6 +49,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
+    import numpy as np
 
     from snowjax.engine import BatchEngine, member_params
     from snowjax.params import Config
@@ -105,12 +107,16 @@ def main(argv=None):
             wall = time.perf_counter() - t0
             (vp, ep), (vm, em) = value(theta0 + h * direction, n), value(theta0 - h * direction, n)
             fd = (float(vp) - float(vm)) / (2 * h)
-            err = abs(ad - fd) / max(abs(fd), 1e-12)
-            ok = err <= a.tolerance and int(ep) == 0 and int(em) == 0
+            err = abs(ad - fd) / max(abs(fd), 1e-300)
+            # below this the difference is round-off of the two velocities, not disagreement
+            floor = 64 * np.finfo(np.float64).eps * max(abs(float(vp)), abs(float(vm))) / h
+            ok = (abs(ad - fd) <= max(a.tolerance * abs(fd), floor) and int(ep) == 0
+                  and int(em) == 0)
             broken = broken or not ok
             if not broken:
                 horizon = n
             print(json.dumps({"rule": name, "steps": n, "ad": ad, "fd": fd, "rel_err": err,
+                              "velocity": float(vp), "round_off": floor,
                               "jvp_wall_s": round(wall, 2), "parameter": a.parameter}),
                   flush=True)
         horizons[name] = horizon

@@ -325,26 +325,24 @@ def sweep(
         raise typer.Exit(130)
 
 
-FIT_QUICK_CONFIG = dict(length=0.96, height=0.8)
-
-
 def fit_settings(quick: bool):
     """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts between iterations
-    (steady flows), or the quick protocol (0.96 m x 0.8 m column, 2 s from the start + 0.5 s
-    average, cold every iteration: a non-steady flow, for CI, notebooks and demonstrations)."""
+    (steady flows), or the quick protocol: the same on a 0.96 m x 2.5 m column
+    (:data:`inversion.quick_start.QUICK_COLUMN`), started from the steady flow shipped in
+    ``data/fit_quick_start.nc`` (:func:`inversion.quick_start.quick_initial`), 0.5 s of
+    relaxation and a 1 s average per iteration."""
     from inversion.fit import FitSpec
+    from inversion.quick_start import QUICK_COLUMN
 
     from .setup import Start
     from .spec import RunSpec
 
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
     if quick:
-        base = dataclasses.replace(base, config=base.config.replace(**FIT_QUICK_CONFIG))
-        # the short flows' misfit is noisy (nearby parameters give other realisations): a wide
-        # smoothing (0.6 in ln eta / logit mu_g) and curvature step, three pairs per start
-        return base, FitSpec(starts=((1.0, 1.0, 0.5), (0.3, 3.0, 0.35)), spinup=2.0,
-                             relax=0.3, average=0.5, max_iter=6, patience=3, curvature_pairs=6,
-                             smoothing=0.6, curvature_step=0.8, pairs=3, learning_rate=0.3)
+        base = dataclasses.replace(base, config=base.config.replace(**QUICK_COLUMN))
+        return base, FitSpec(warm_start=True, starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
+                             spinup=1.0, relax=0.5, average=1.0, max_iter=4, patience=3,
+                             curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3)
     return base, FitSpec(warm_start=True, spinup=60.0, relax=2.0, average=5.0, max_iter=15)
 
 
@@ -353,8 +351,9 @@ def fit(
     profile: str = typer.Argument(..., help="profile file (CSV or netCDF, see data/README.md), "
                                   "or 'front' / 'tail' for the default VdlS #20173032 profiles"),
     out: Path = typer.Option(..., "--out", help="output netCDF file (resumed if it exists)"),
-    quick: bool = typer.Option(False, "--quick", help="small column, short non-steady runs "
-                               "(minutes; a demonstration, not a physical fit)"),
+    quick: bool = typer.Option(False, "--quick", help="a 0.96 m long, full-depth column "
+                               "started from the steady flow in data/fit_quick_start.nc "
+                               "(minutes)"),
     png: Path = typer.Option(None, "--png", help="figure of the fit (default: OUT with .png)"),
     starts: str = typer.Option(None, "--starts", help="starts 'eta_a,eta_f,mu_g;...' (run "
                                "together as one batch)"),
@@ -404,14 +403,21 @@ def fit(
             _fail(f"--height-mode must be 'absolute' or 'normalised', got {height_mode!r}")
         typer.echo(f"fit: profile {prof.name or profile} ({prof.method}); {len(spec.starts)} "
                    f"starts x {2 * spec.pairs} members per iteration"
-                   + (" [quick: short non-steady runs, not a physical fit]" if quick else ""))
-        initial = None
+                   + (" [quick: a 0.96 m long column]" if quick else ""))
+        initial, source = None, ""
+        if warm_from is None and quick:
+            from inversion.quick_start import QUICK_START, quick_initial
+
+            initial, source = quick_initial(), str(QUICK_START.relative_to(QUICK_START.parents[1]))
+            typer.echo(f"fit: every member starts from the steady flow in {source} "
+                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
         if warm_from is not None:
             from .io import read_result, warm_start_from_dataset
 
             if not Path(warm_from).is_file():
                 _fail(f"--warm-from: no such file {warm_from}")
             initial = warm_start_from_dataset(read_result(warm_from, attrs=()), str(warm_from))
+            source = str(warm_from)
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
         from .rollout import terminate_as_interrupt
@@ -419,7 +425,7 @@ def fit(
         with terminate_as_interrupt():
             ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
                          progress=progress,
-                         initial_source=str(warm_from) if warm_from is not None else "",
+                         initial_source=source,
                          redo_curvature=redo_curvature)
     except (ProfileError, ParameterError, ValueError) as e:
         _fail(str(e))

@@ -16,7 +16,11 @@ spread. Measured (2026-12-17, on the contact table): exact bond count 0.80, 0.20
 paired profile differences (w = 0.01) -0.088 +- 0.078, 0.040 +- 0.010, 0.001 +- 0.008,
 -0.004 +- 0.009, 0.010 +- 0.012 m/s (bins from the ground up; pooled over the bins, +- 0.036),
 against a seed spread of the exact profile of 0.28, 0.14, 0.20, 0.16, 0.12 m/s; w = 0.5 is
-0.39 m/s slower in the top bin (pooled error 0.078). A per-bin check at 3 of each bin's own
+0.39 m/s slower in the top bin (pooled error 0.078). Since issue 15 (the smooth rule keeps the
+stored bond load instead of rescaling it by kept / new) the wide rule's partial bonds slow the
+profile much less: 2026-12-18, w = 0.5: -0.064 m/s in the top bin (1.8 pooled errors), w = 1:
+-0.19 m/s (3.3), so the profile check's power is no longer shown by a wide surrogate here; the
+bond state still is (test below). A per-bin check at 3 of each bin's own
 errors is not supported by three packings: the 0.3-0.6 m bin differs by 4.2 of its (2 degrees
 of freedom) errors, and a different chaotic realisation (a changed rounding) moves that.
 """
@@ -103,22 +107,16 @@ def test_small_width_matches_the_exact_rule_within_the_seed_spread(table):
     mean, se = _paired(table, "small", "bonds")
     assert abs(mean) <= 3 * se, (mean, se)
     # the paired profile: every bin within 4 pooled standard errors (measured: at most 2.4,
-    # error 0.036 m/s; the large width's top bin is 5.0 of its own, see below)
+    # error 0.036 m/s; see the module docstring for the wide surrogate)
     mean, se = _paired_profile(table, "small")
     assert np.all(np.abs(mean) <= 4 * se), (mean, se)
     # the flow is really flowing and the profile is sheared (not a trivial agreement)
     assert np.all(ex["profile"][:, -1] > 1.0) and np.all(ex["profile"][:, -1] > ex["profile"][:, 0])
 
 
-def test_large_width_differs_measurably_from_the_exact_rule(table):
-    ex, sm, lg = table["exact"], table["small"], table["large"]
-    # partial bonds on every touching contact: far more bond state than the exact rule forms
+def test_large_width_gives_every_touching_contact_a_partial_bond(table):
+    ex = table["exact"]
+    # sigmoid(-1/w) = 0.12 per touching contact at w = 0.5: far more bond state than the exact
+    # rule forms
     mean, se = _paired(table, "large", "bonds")
     assert mean > 10 * se and mean > 20 * max(np.mean(ex["bonds"]), 1.0), (mean, se)
-    # ... which makes the column cohesive and slows its upper part: the check the small width
-    # passes fails here (paired: the top bin 0.39 m/s slower, 5.0 pooled standard errors)
-    mean, se = _paired_profile(table, "large")
-    assert -mean[-1] > 4 * se, (mean, se)
-    diff_sm = np.sqrt(np.mean((sm["profile"].mean(0) - ex["profile"].mean(0)) ** 2))
-    diff_lg = np.sqrt(np.mean((lg["profile"].mean(0) - ex["profile"].mean(0)) ** 2))
-    assert diff_lg > 3 * diff_sm
