@@ -40,10 +40,10 @@ def main(argv=None):
     host_devices(a.cpu_devices)  # before JAX's backend starts
     from inversion.fit import fit
     from inversion.twin import synthetic_profile
-    from snowjax.cli import fit_settings
+    from snowjax.cli import small_fit_settings
     from snowjax.setup import build_column
 
-    base, spec = fit_settings(quick=True)
+    base, spec = small_fit_settings()
     if a.size == "full":
         base = dataclasses.replace(base, config=base.config.replace(length=3.2, height=2.5))
     spin, avg = (float(x) for x in a.protocol.split(","))

@@ -325,6 +325,23 @@ def sweep(
         raise typer.Exit(130)
 
 
+def small_fit_settings():
+    """(RunSpec, FitSpec) of the CI-sized protocol for tests and benchmarks: a 0.96 m x 0.8 m
+    column, 2 s from the cold start + 0.5 s averages (a non-steady flow; not a physical fit)."""
+    from inversion.fit import FitSpec
+
+    from .setup import Start
+    from .spec import RunSpec
+
+    base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
+    base = dataclasses.replace(base, config=base.config.replace(length=0.96, height=0.8))
+    # the short flows' misfit is noisy (nearby parameters give other realisations): a wide
+    # smoothing (0.6 in ln eta / logit mu_g) and curvature step, three pairs per start
+    return base, FitSpec(starts=((1.0, 1.0, 0.5), (0.3, 3.0, 0.35)), spinup=2.0, relax=0.3,
+                         average=0.5, max_iter=6, patience=3, curvature_pairs=6, smoothing=0.6,
+                         curvature_step=0.8, pairs=3, learning_rate=0.3)
+
+
 def fit_settings(quick: bool):
     """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts between iterations
     (steady flows), or the quick protocol: the same on a 0.96 m x 2.5 m column

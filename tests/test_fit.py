@@ -161,10 +161,10 @@ TRUTH = (1.0, 1.0, 0.25)
 
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory):
-    from snowjax.cli import fit_settings
+    from snowjax.cli import small_fit_settings
     from snowjax.setup import build_column
 
-    base, spec = fit_settings(quick=True)
+    base, spec = small_fit_settings()
     base = dataclasses.replace(base, config=base.config.replace(dtype="float32"))
     spec = dataclasses.replace(spec, starts=((0.5, 2.0, 0.55), (2.0, 0.5, 0.4)), floor_m_s=0.1,
                                max_iter=4, patience=3, pairs=2)
@@ -374,11 +374,11 @@ def flowing_state(tmp_path_factory):
     ``snowjax reproduce`` stores its final states, and read back."""
     import xarray as xr
 
-    from snowjax.cli import fit_settings
+    from snowjax.cli import small_fit_settings
     from snowjax.io import add_final_state, read_dataset, warm_start_from_dataset, write_dataset
     from snowjax.run import run
 
-    base, spec = fit_settings(quick=True)
+    base, spec = small_fit_settings()
     base = dataclasses.replace(base, config=base.config.replace(dtype="float64"), t_min=0.3,
                                t_max=0.3, record_interval=0.05, record_duration=0.1)
     first = run(base, progress=False)
@@ -459,10 +459,10 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 from inversion.fit import Evaluator, to_unconstrained
 from inversion.profiles import load_default
-from snowjax.cli import fit_settings
+from snowjax.cli import small_fit_settings
 from snowjax.setup import build_column
 from snowjax.sweep import BatchEngine
-base, spec = fit_settings(quick=True)
+base, spec = small_fit_settings()
 base = dataclasses.replace(base, config=base.config.replace(dtype="float64"))
 spec = dataclasses.replace(spec, average=0.02, record_interval=0.01)
 col = build_column(base.config, base.seed)
