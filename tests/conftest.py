@@ -1,10 +1,25 @@
-"""Strict JAX settings for the whole test suite.
+"""Strict JAX settings for the whole test suite, and a bound on what one test process keeps.
 
 x64 is enabled so that tests which check gradients or conservation can ask for float64; the
 simulator itself takes its dtype from the static configuration, so fp32 paths stay fp32.
+
+Every XLA CPU executable holds about three memory maps of JIT code while JAX caches it. The
+suite compiles a few thousand of them, and one process running all of it passed Linux's default
+limit of 65530 maps (``vm.max_map_count``): the next compile then segfaulted (CI exit 139,
+twice). Clearing JAX's caches after each test module releases them.
 """
 
+import gc
+
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_executables():
+    yield
+    jax.clear_caches()
+    gc.collect()
