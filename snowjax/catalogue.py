@@ -1,12 +1,14 @@
 """The reproduction's catalogue: its modes (full, quick) and jobs, with the paper's values.
 
-``jobs(mode)`` lists every job of ``snowjax reproduce`` in run order: scenarios 1-7, the Fig 7a
-ground-friction study, the Fig 7b decays and the Fig 10 transition. ``docs/REPRODUCE.md``
-describes each study and what was found.
+``jobs(mode, seeds)`` lists every job of ``snowjax reproduce`` in run order: scenarios 1-7, the
+Fig 7a ground-friction study, the Fig 7b decays and the Fig 10 transition, first with packing
+seed 0, then repeated for seeds 1 .. seeds - 1. ``docs/REPRODUCE.md`` describes each study and
+what was found.
 
 Example::
 
     [j.key for j in jobs(QUICK)][:2]  # ['scenario_1', 'scenario_2']
+    jobs(QUICK, seeds=2)[-1].key  # 'fig10_transition_seed1'
 """
 
 from __future__ import annotations
@@ -72,6 +74,12 @@ class Job(NamedTuple):
     paper: dict  # the paper's values: shape, slip/surface/mean_velocity, bond_fraction, ...
     depends: str | None = None  # key of the job whose final state starts this one
     extra: dict = {}  # study settings that define the job besides the spec (JSON-able)
+    base: str | None = None  # the seed-0 job this one repeats with another packing seed
+
+    @property
+    def row(self) -> str:
+        """The table row this job contributes to: its own key, or its seed-0 job's."""
+        return self.base or self.key
 
 
 def _spec(mode: Mode, name: str, eta_a, eta_f, mu_g, start: Start, fixed: float | None = None):
@@ -83,8 +91,28 @@ def _spec(mode: Mode, name: str, eta_a, eta_f, mu_g, start: Start, fixed: float 
                    config=mode.config, record_interval=mode.record_interval, name=name, **times)
 
 
-def jobs(mode: Mode) -> list[Job]:
-    """Every job of the reproduction in run order (scenario 1 before the transition)."""
+def jobs(mode: Mode, seeds: int = 1) -> list[Job]:
+    """Every job of the reproduction in run order (scenario 1 before the transition).
+
+    Args:
+      mode: :data:`FULL` or :data:`QUICK`.
+      seeds: packing seeds 0 .. seeds - 1; the jobs of seed s > 0 are seed 0's with key suffix
+        ``_seed<s>`` (and a transition that starts from that seed's scenario 1).
+    """
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be an integer >= 1, got {seeds!r}")
+    base = _seed0_jobs(mode)
+    return base + [_replica(j, s) for s in range(1, seeds) for j in base]
+
+
+def _replica(job: Job, seed: int) -> Job:
+    """``job`` with packing seed ``seed`` (its key and its dependency suffixed ``_seed<s>``)."""
+    spec = dataclasses.replace(job.spec, seed=seed, name=f"{job.spec.name}, seed {seed}")
+    return job._replace(key=f"{job.key}_seed{seed}", spec=spec, base=job.key,
+                        depends=None if job.depends is None else f"{job.depends}_seed{seed}")
+
+
+def _seed0_jobs(mode: Mode) -> list[Job]:
     out = []
     for n, sc in SCENARIOS.items():
         rep = sc.paper

@@ -194,10 +194,14 @@ def reproduce(
                                    "Fig 7 jobs (1: one by one)"),
     devices: int = typer.Option(0, "--cpu-devices", help="host CPU devices to split the "
                                 "batches over (0: JAX's default)"),
+    seeds: int = typer.Option(1, "--seeds", help="packing seeds 0..N-1 per job; table.csv "
+                              "gives means and <column>_spread (std over seeds)"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
     if batch_size < 1:
         _fail(f"--batch-size must be >= 1, got {batch_size}")
+    if seeds < 1:
+        _fail(f"--seeds must be >= 1, got {seeds}")
     if devices < 0:
         _fail(f"--cpu-devices must be >= 0, got {devices}")
     host_devices(devices)
@@ -206,7 +210,7 @@ def reproduce(
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
     try:
         summary = run_all(out, quick=quick, only=keys, progress=progress, log=typer.echo,
-                          batch_size=batch_size)
+                          batch_size=batch_size, seeds=seeds)
     except ValueError as e:
         _fail(str(e))
     if summary.interrupted:

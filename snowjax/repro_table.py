@@ -1,11 +1,13 @@
 """The reproduction's table: one row per job, the paper's values next to snowjax's.
 
 :func:`table_row` measures a job's file (:func:`snowjax.analysis.profile_metrics`);
-:func:`write_table` writes ``table.csv`` (columns :data:`TABLE_COLUMNS`) and ``table.md``.
+:func:`seed_rows` turns the rows of several packing seeds into one row of means and spreads;
+:func:`write_table` writes ``table.csv`` (columns :data:`TABLE_COLUMNS`), ``table.md`` and,
+with several seeds, ``table_seeds.csv`` (one row per run).
 
 Example::
 
-    write_table([table_row(job, ds, QUICK)], out, QUICK, wall_time=60.0)
+    write_table(seed_rows([table_row(job, ds, QUICK)], [job]), out, QUICK, wall_time=60.0)
 """
 
 from __future__ import annotations
@@ -19,9 +21,29 @@ import numpy as np
 from .analysis import SHAPE_EQUIVALENT, V_STOPPED, profile_metrics, recording_mean_velocity
 from .catalogue import SETUP_FLOW_HEIGHT, Job, Mode
 
-__all__ = ["TABLE_COLUMNS", "table_row", "failed_row", "write_table"]
+__all__ = ["TABLE_COLUMNS", "SEED_COLUMNS", "SPREAD_OF", "table_row", "failed_row",
+           "seed_rows", "write_table"]
 
-TABLE_COLUMNS = [
+# snowjax's measured values: each gets a ``<column>_spread`` column (std over seeds, ddof 1)
+SPREAD_OF = (
+    "slip_velocity_snowjax", "surface_velocity_snowjax", "max_velocity_snowjax",
+    "mean_velocity_snowjax", "lower_half_shear_share", "bond_fraction_snowjax",
+    "bond_fraction_upper_snowjax", "bond_fraction_lower_snowjax", "flow_height_snowjax",
+    "layer_height_snowjax",
+)
+
+
+def _with_spreads(columns):
+    out = []
+    for c in columns:
+        out.append(c)
+        if c in SPREAD_OF:
+            out.append(f"{c}_spread")
+    return out
+
+
+# one run's row (table_seeds.csv); table.csv adds the seed count and the spreads
+SEED_COLUMNS = [
     "row", "study", "mode", "status", "n_disks", "simulated_time_s",
     "slip_velocity_paper", "slip_velocity_snowjax", "slip_velocity_rel_diff",
     "surface_velocity_paper", "surface_velocity_snowjax", "surface_velocity_rel_diff",
@@ -34,6 +56,8 @@ TABLE_COLUMNS = [
     "layer_height_paper", "layer_height_snowjax", "layer_height_rel_diff",
     "paper_note",
 ]
+TABLE_COLUMNS = (_with_spreads(SEED_COLUMNS[:4]) + ["n_seeds", "seeds", "shapes_snowjax"]
+                 + _with_spreads(SEED_COLUMNS[4:]))
 
 
 def _rel(snow, paper):
@@ -50,7 +74,7 @@ def table_row(job: Job, ds, mode: Mode) -> dict:
                         ds["bond_fraction"].values, ds["density"].values) \
         if "velocity" in ds else None
     p = job.paper
-    row = {c: "" for c in TABLE_COLUMNS}
+    row = {c: "" for c in SEED_COLUMNS}
     row.update(row=job.key, study=job.study, mode=mode.name, status=ds.attrs.get("status", ""),
                n_disks=int(ds.attrs.get("n_flowing_disks", 0)),
                simulated_time_s=float(ds["time"].values[-1]) if ds["time"].size else math.nan,
@@ -85,7 +109,7 @@ def table_row(job: Job, ds, mode: Mode) -> dict:
 
 def failed_row(job: Job, error: str | None, mode: Mode) -> dict:
     """The paper's values of a job that failed (``error``) or was not run (None)."""
-    row = {c: "" for c in TABLE_COLUMNS}
+    row = {c: "" for c in SEED_COLUMNS}
     p = job.paper
     tail = "not run yet" if error is None else f"snowjax run failed: {error}"
     row.update(row=job.key, study=job.study, mode=mode.name,
@@ -98,6 +122,58 @@ def failed_row(job: Job, error: str | None, mode: Mode) -> dict:
     return row
 
 
+def _number(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def seed_rows(rows: list[dict], jobs: list[Job]) -> list[dict]:
+    """One row per seed-0 job: snowjax's values averaged over the seeds that ran (``jobs[k]``
+    made ``rows[k]``), their standard deviation (ddof 1) in ``<column>_spread``, the relative
+    differences of the means, the most frequent shape (the first seed's on a tie). Failed or
+    missing seeds count in ``status`` and ``seeds`` only."""
+    groups: dict[str, list[tuple[Job, dict]]] = {}
+    for job, r in zip(jobs, rows, strict=True):
+        groups.setdefault(job.row, []).append((job, r))
+    out = []
+    for key, members in groups.items():
+        first = members[0][1]
+        ok = [(j, r) for j, r in members if r["status"] in ("complete", "not-steady")]
+        row = {c: "" for c in TABLE_COLUMNS}
+        row.update({c: first[c] for c in SEED_COLUMNS if c.endswith("_paper")
+                    or c in ("study", "mode", "paper_note")})
+        row["row"] = key
+        statuses = [r["status"] for _, r in members]
+        row["status"] = (statuses[0] if len(set(statuses)) == 1 else ", ".join(
+            f"{st} x{statuses.count(st)}" for st in dict.fromkeys(statuses)))
+        row["n_seeds"] = len(ok)
+        row["seeds"] = " ".join(str(j.spec.seed) for j, _ in ok)
+        if not ok:
+            row["paper_note"] = first["paper_note"]
+            out.append(row)
+            continue
+        for c in ("n_disks", "simulated_time_s") + SPREAD_OF:
+            vals = np.array([_number(r[c]) for _, r in ok])
+            vals = vals[np.isfinite(vals)]
+            row[c] = float(vals.mean()) if vals.size else math.nan
+            if c in SPREAD_OF:
+                row[f"{c}_spread"] = float(vals.std(ddof=1)) if vals.size > 1 else math.nan
+        if np.isfinite(row["n_disks"]):
+            row["n_disks"] = int(round(row["n_disks"]))
+        for q in ("slip_velocity", "surface_velocity", "mean_velocity", "flow_height",
+                  "layer_height"):
+            row[f"{q}_rel_diff"] = _rel(row[f"{q}_snowjax"], first[f"{q}_paper"] or None)
+        shapes = [r["shape_snowjax"] for _, r in ok]
+        row["shapes_snowjax"] = " ".join(shapes)
+        row["shape_snowjax"] = max(dict.fromkeys(shapes), key=shapes.count)  # first of the most
+        row["shape_match"] = next(r["shape_match"] for _, r in ok
+                                  if r["shape_snowjax"] == row["shape_snowjax"])
+        out.append(row)
+    return out
+
+
 def _fmt(v, digits=3):
     if isinstance(v, bool):
         return "yes" if v else "no"
@@ -106,21 +182,31 @@ def _fmt(v, digits=3):
     return str(v)
 
 
-def write_table(rows: list[dict], out: Path, mode: Mode, wall_time: float,
-                sim_wall: float = math.nan) -> tuple[Path, Path]:
-    csv_path, md_path = out / "table.csv", out / "table.md"
-    tmp = csv_path.with_name("table.csv.part")
+def _write_csv(path: Path, columns, rows):
+    tmp = path.with_name(path.name + ".part")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=TABLE_COLUMNS)
+        w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()
         for r in rows:
             w.writerow({k: _fmt(v, 6) for k, v in r.items()})
-    tmp.replace(csv_path)
+    tmp.replace(path)
+
+
+def write_table(rows: list[dict], out: Path, mode: Mode, wall_time: float,
+                sim_wall: float = math.nan, runs: list[dict] | None = None) -> tuple[Path, Path]:
+    """``table.csv`` and ``table.md`` from ``rows`` (:func:`seed_rows`); ``runs``, the rows of
+    the single runs, go to ``table_seeds.csv`` when given."""
+    csv_path, md_path = out / "table.csv", out / "table.md"
+    _write_csv(csv_path, TABLE_COLUMNS, rows)
+    if runs is not None:
+        _write_csv(out / "table_seeds.csv", SEED_COLUMNS, runs)
 
     def trio(r, q):
         a, b, c = (_fmt(r[f"{q}_paper"]), _fmt(r[f"{q}_snowjax"]), _fmt(r[f"{q}_rel_diff"], 2))
         if not (a or b):
             return ""
+        spread = _fmt(r.get(f"{q}_snowjax_spread", ""), 2)
+        b = f"{b} +- {spread}" if b and spread else b
         return f"{a or '-'} / {b or '-'}" + (f" ({float(c):+.0%})" if c else "")
 
     cfg = mode.config
@@ -134,6 +220,10 @@ def write_table(rows: list[dict], out: Path, mode: Mode, wall_time: float,
         "at 0.85, 'typically 0.8' in the flow). Definitions and the shape criteria: "
         "`docs/REPRODUCE.md`.", "",
     ]
+    n_max = max((int(r["n_seeds"]) for r in rows if r["n_seeds"] != ""), default=0)
+    if n_max > 1:
+        lines += [f"snowjax's values are means over up to {n_max} packing seeds, +- their "
+                  "standard deviation (one row per run: `table_seeds.csv`).", ""]
     if mode.name == "quick":
         lines += ["**Quick mode**: a small column and a few seconds of flow; the numbers are not "
                   "comparable with the paper's full-size values (only qualitative facts are "

@@ -1,8 +1,9 @@
 """``snowjax reproduce``: run the paper's studies into one directory, resumably.
 
 :func:`reproduce` runs every job of :func:`snowjax.catalogue.jobs` (scenarios 1-7, Fig 7,
-Fig 10) into ``DIR/<job>.nc``, draws the figures (:mod:`snowjax.plot`) and writes the table
-(:mod:`snowjax.repro_table`). A finished job is skipped on a rerun; an interrupted one resumes
+Fig 10) into ``DIR/<job>.nc``, for one or several packing seeds, draws the figures
+(:mod:`snowjax.plot`, seed 0) and writes the table (:mod:`snowjax.repro_table`: means and
+spreads over the seeds). A finished job is skipped on a rerun; an interrupted one resumes
 from its checkpoint; a failed one is recorded in ``<job>.failed.json``. The Fig 7 jobs run as
 members of one batched rollout. What each study is and what was found: ``docs/REPRODUCE.md``.
 
@@ -27,12 +28,13 @@ from .analysis import SHAPE_EQUIVALENT, classify_shape, profile_metrics
 from .catalogue import FULL, QUICK, Job, Mode, jobs
 from .params import LinearRamp, cohesion_from_eta
 from .plot import plot_fig7, plot_fig10, plot_scenario_job
-from .repro_table import TABLE_COLUMNS, failed_row, table_row, write_table
+from .repro_table import TABLE_COLUMNS, failed_row, seed_rows, table_row, write_table
 from .setup import Start
 
 __all__ = [
     "Mode", "QUICK", "FULL", "Job", "jobs", "reproduce", "profile_metrics",
-    "classify_shape", "TABLE_COLUMNS", "SHAPE_EQUIVALENT", "job_done",
+    "classify_shape", "TABLE_COLUMNS", "SHAPE_EQUIVALENT", "job_done", "failed_row",
+    "seed_rows",
 ]
 
 
@@ -242,8 +244,11 @@ class Summary(NamedTuple):
 
 def reproduce(out, quick: bool = False, only: list[str] | None = None, progress: bool = True,
               mode: Mode | None = None, log: Callable[[str], None] = print,
-              batch_size: int = 8, devices=None) -> Summary:
+              batch_size: int = 8, devices=None, seeds: int = 1) -> Summary:
     """Run (or resume) the reproduction into directory ``out``; see the module docstring.
+
+    ``seeds``: every job runs with packing seeds 0 .. seeds - 1 (:func:`jobs`); the table's
+    rows are means over them with ``<column>_spread`` columns.
 
     SIGTERM is handled like Ctrl-C: the running job is written as "interrupted" (with a
     checkpoint it resumes from) and the call returns.
@@ -251,14 +256,15 @@ def reproduce(out, quick: bool = False, only: list[str] | None = None, progress:
     from .rollout import terminate_as_interrupt
 
     with terminate_as_interrupt():
-        return _reproduce(out, quick, only, progress, mode, log, batch_size, devices)
+        return _reproduce(out, quick, only, progress, mode, log, batch_size, devices, seeds)
 
 
-def _reproduce(out, quick, only, progress, mode, log, batch_size, devices) -> Summary:
+def _reproduce(out, quick, only, progress, mode, log, batch_size, devices, seeds) -> Summary:
     """The body of :func:`reproduce`.
 
-    ``only``: job keys or study names ("scenario", "fig7a", "fig7b", "fig10") to restrict to;
-    a dependency (scenario_1 for the transition) is added. ``mode`` overrides quick/full.
+    ``only``: job keys or study names ("scenario", "fig7a", "fig7b", "fig10") to restrict to
+    (a seed-0 key selects its other seeds too); a dependency (scenario_1 for the transition)
+    is added. ``mode`` overrides quick/full.
     ``batch_size``: members per batch for the studies of :data:`BATCHED_STUDIES` (1: every job
     alone through :func:`snowjax.run.run`); ``devices``: JAX devices the batches are split over
     (default: all local devices).
@@ -271,13 +277,14 @@ def _reproduce(out, quick, only, progress, mode, log, batch_size, devices) -> Su
     mode = mode or (QUICK if quick else FULL)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    todo = jobs(mode)
+    todo = jobs(mode, seeds)
+    everything = list(todo)
     if only:
         known = {j.key for j in todo} | {j.study for j in todo}
         unknown = sorted(set(only) - known)
         if unknown:
             raise ValueError(f"unknown job or study {unknown}; allowed: {sorted(known)}")
-        keep = {j.key for j in todo if j.key in only or j.study in only}
+        keep = {j.key for j in todo if j.key in only or j.row in only or j.study in only}
         keep |= {j.depends for j in todo if j.key in keep and j.depends}
         todo = [j for j in todo if j.key in keep]
     from .rollout import SimulationError
@@ -369,7 +376,6 @@ def _reproduce(out, quick, only, progress, mode, log, batch_size, devices) -> Su
             log("interrupted: stopping; run again to resume")
             break
     # finished jobs outside ``only`` still belong in the table and the study figures
-    everything = jobs(mode)
     for job in everything:
         path = out / f"{job.key}.nc"
         if job.key not in results and job.key not in failed:
@@ -377,25 +383,29 @@ def _reproduce(out, quick, only, progress, mode, log, batch_size, devices) -> Su
                 results[job.key] = read_dataset(path)
             elif _failure(out, job) is not None:
                 failed[job.key] = _failure(out, job)
-    # figures: for jobs run now, or whose picture is missing
+    # figures (seed 0): for jobs run now, or whose picture is missing
     for job in todo:
         ds = results.get(job.key)
-        if ds is None or job.study != "scenario":
+        if ds is None or job.study != "scenario" or job.base is not None:
             continue
         if job.key in ran or not (out / f"{job.key}_particles.png").exists():
             plot_scenario_job(job, ds, out)
-    if any(k.startswith("fig7") for k in results) and (
-            any(k.startswith("fig7") for k in ran) or not (out / "fig7.png").exists()):
-        plot_fig7(results, out, mode,
-                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"))
+    seed0 = {j.key for j in everything if j.base is None}
+    if any(k.startswith("fig7") for k in results if k in seed0) and (
+            any(k.startswith("fig7") for k in ran if k in seed0)
+            or not (out / "fig7.png").exists()):
+        plot_fig7({k: ds for k, ds in results.items() if k in seed0}, out, mode,
+                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"
+                               and j.key in seed0))
     if "fig10_transition" in results and ("fig10_transition" in ran
                                           or not (out / "fig10.png").exists()):
         plot_fig10(results["fig10_transition"], results.get("scenario_1"), out, mode)
-    rows = [table_row(j, results[j.key], mode) if j.key in results
+    runs = [table_row(j, results[j.key], mode) if j.key in results
             else failed_row(j, failed.get(j.key), mode) for j in everything]
+    rows = seed_rows(runs, everything)
     wall = _time.perf_counter() - wall0
     sim_wall = sum(float(ds.attrs.get("wall_time_s", 0.0)) for ds in results.values())
-    write_table(rows, out, mode, wall, sim_wall)
+    write_table(rows, out, mode, wall, sim_wall, runs=runs if seeds > 1 else None)
     log(f"ran {len(ran)}, skipped {len(skipped)} jobs in {wall:.0f} s; wrote {out / 'table.csv'}"
         f" and {out / 'table.md'}")
     return Summary(out, ran, skipped, rows, wall, interrupted)

@@ -334,3 +334,76 @@ def test_fig7_marks_a_failed_member_and_breaks_its_line(tmp_path, monkeypatch):
     cross = next(ln for ln in red if ln.get_marker() == "x")
     np.testing.assert_allclose(cross.get_xdata(), [grid[1]])
     assert "run failed (no result)" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_seeds_repeat_every_job_and_the_table_gives_means_and_spreads(tmp_path):
+    """``seeds=3``: each job runs with packing seeds 0, 1, 2 (other packings, so other
+    results); table.csv's row is their mean with the standard deviation in ``*_spread``,
+    table_seeds.csv keeps the three runs, and the figures are seed 0's."""
+    mode = _tiny_mode()
+    summary = R.reproduce(tmp_path, progress=False, log=lambda s: None, mode=mode, seeds=3,
+                          only=["scenario_1", "fig7b_v3"])
+    keys = [f"{k}{s}" for k in ("scenario_1", "fig7b_v3") for s in ("", "_seed1", "_seed2")]
+    assert sorted(summary.ran) == sorted(keys)
+    files = {k: read_dataset(tmp_path / f"{k}.nc") for k in keys}
+    assert [files[f"scenario_1{s}"].attrs["seed"] for s in ("", "_seed1", "_seed2")] == [0, 1, 2]
+    pos = [files[f"scenario_1{s}"]["final_position"].values for s in ("", "_seed1", "_seed2")]
+    for a, b in ((0, 1), (1, 2)):  # other packings (the disk count may differ too)
+        assert pos[a].shape != pos[b].shape or not np.allclose(pos[a], pos[b])
+    assert not (tmp_path / "scenario_1_seed1.png").exists()
+    assert (tmp_path / "scenario_1.png").exists()
+    with open(tmp_path / "table_seeds.csv") as f:
+        runs = {r["row"]: r for r in csv.DictReader(f)}
+    assert len(runs) == 3 * len(R.jobs(mode))
+    with open(tmp_path / "table.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == R.TABLE_COLUMNS
+        rows = {r["row"]: r for r in reader}
+    assert list(rows) == [j.key for j in R.jobs(mode)]
+    for key in ("scenario_1", "fig7b_v3"):
+        row = rows[key]
+        assert row["n_seeds"] == "3" and row["seeds"] == "0 1 2"
+        for col in ("mean_velocity_snowjax", "surface_velocity_snowjax", "bond_fraction_snowjax"):
+            vals = np.array([float(runs[k][col]) for k in keys if k.startswith(key)])
+            tol = 1e-5 * np.abs(vals).max()  # the CSV keeps 6 significant digits
+            assert float(row[col]) == pytest.approx(vals.mean(), abs=tol)
+            assert float(row[f"{col}_spread"]) == pytest.approx(vals.std(ddof=1), abs=tol)
+            if "velocity" in col:
+                assert vals.std() > 0, col  # the seeds differ (bonds may all be whole)
+    s1 = rows["scenario_1"]
+    assert float(s1["surface_velocity_rel_diff"]) == pytest.approx(
+        (float(s1["surface_velocity_snowjax"]) - 33) / 33, rel=1e-4)
+    assert rows["scenario_2"]["status"] == "not run" and rows["scenario_2"]["n_seeds"] == "0"
+    assert "+-" in (tmp_path / "table.md").read_text()
+
+
+def test_seed_rows_count_only_the_seeds_that_ran():
+    jobs = [j for j in R.jobs(R.QUICK, seeds=3) if j.row == "scenario_7"]
+    assert [j.key for j in jobs] == ["scenario_7", "scenario_7_seed1", "scenario_7_seed2"]
+    assert [j.spec.seed for j in jobs] == [0, 1, 2]
+    fig10 = [j for j in R.jobs(R.QUICK, seeds=2) if j.study == "fig10"]
+    assert [j.depends for j in fig10] == ["scenario_1", "scenario_1_seed1"]
+    rows = []
+    for j, v, shape in zip(jobs, (2.0, 4.0, None), ("plug", "plug", None), strict=True):
+        if v is None:
+            rows.append(R.failed_row(j, "runaway overlap", R.QUICK))
+            continue
+        r = R.failed_row(j, None, R.QUICK)
+        r.update(status="complete", slip_velocity_snowjax=v, shape_snowjax=shape,
+                 shape_match=True)
+        rows.append(r)
+    (row,) = R.seed_rows(rows, jobs)
+    assert row["row"] == "scenario_7" and row["n_seeds"] == 2 and row["seeds"] == "0 1"
+    assert row["status"] == "complete x2, failed x1"
+    assert row["slip_velocity_snowjax"] == 3.0
+    assert row["slip_velocity_snowjax_spread"] == pytest.approx(np.sqrt(2.0))
+    assert row["slip_velocity_rel_diff"] == pytest.approx(0.5)  # paper: a plug at ~2 m/s
+    assert row["shape_snowjax"] == "plug" and row["shape_match"] is True
+    with pytest.raises(ValueError, match="seeds must be an integer >= 1"):
+        R.jobs(R.QUICK, seeds=0)
+
+
+def test_cli_reproduce_rejects_a_bad_seed_count(tmp_path):
+    res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path),
+                                   "--seeds", "0"])
+    assert res.exit_code == 2 and "--seeds must be >= 1" in res.output
