@@ -1,24 +1,29 @@
-"""Bias and variance of the fit's gradient estimator on the simulator (not an analytic toy).
+"""Bias and variance of the fit's gradient estimators on the simulator (not an analytic toy).
 
-    python benchmarks/estimator_bias_variance.py [--profile front] [--repeats 8] [--pairs 3]
-        [--fd-draws 16] [--fd-step 0.3] [--at 1,1,0.5]
+    python benchmarks/estimator_bias_variance.py [--profile front] [--repeats 6] [--pairs 2]
+        [--fd-draws 8] [--fd-step 0.3] [--at 0.3,1.5,0.3] [--ad-window-steps 80,320,1280]
+        [--ad-windows 4]
 
 At one point u0 (``--at``, physical eta_a, eta_f, mu_g) of the quick fit's protocol
-(``snowjax.cli.fit_settings(quick=True)``: 0.96 m x 0.8 m column, 2 s spin-up, 0.5 s average,
-smoothing s = 0.6 in u = (ln eta_a, ln eta_f, logit mu_g)), against ``--profile``:
+(``snowjax.cli.fit_settings(quick=True)``: the 0.96 m x 2.5 m column, every member starting
+from the steady flow of ``data/fit_quick_start.nc``, ``relax`` s, then an ``average`` s
+profile; smoothing s in u = (ln eta_a, ln eta_f, logit mu_g)), against ``--profile``:
 
-* the estimator as the fit uses it: ``--repeats`` independent antithetic estimates
+* the smoothing estimator as the fit uses it: ``--repeats`` independent antithetic estimates
   (:func:`inversion.fit.antithetic_gradient`), each from ``--pairs`` pairs u0 +- s eps;
   their mean, their observed scatter (standard deviation over repeats) and the mean of the
   ``grad_std`` each estimate reports (the fit records it per iteration: is it honest?);
+* the AD estimator (``fit --gradient ad``, :mod:`inversion.ad_gradient`) on the same members'
+  flows, for each window length in ``--ad-window-steps``: each member's windowed-tangent
+  gradient at its own u, averaged over the estimate's members (so it targets the same
+  smoothed gradient), with its reported standard error;
 * a reference: the central finite difference of the smoothed objective along each axis,
   dF_i = mean_k [J(u0 + h e_i + s eps_k) - J(u0 - h e_i + s eps_k)] / (2 h), with common draws
-  eps_k (``--fd-draws``, independent of the estimator's), and its standard error over k.
+  eps_k (``--fd-draws``, independent of the estimators'), and its standard error over k.
 
-The estimator is unbiased for the gradient of the smoothed objective by construction, so
-z_i = (mean estimate - FD) / sqrt(se_mean^2 + se_FD^2) should be O(1); the FD has its own
-O(h^2) bias from the curvature of the smoothed objective. Every member (repeats x 2 pairs +
-3 axes x 2 x draws) runs in one batch; ends with one JSON line.
+z_i = (mean estimate - FD) / sqrt(se_mean^2 + se_FD^2) is O(1) for an unbiased estimator; the
+FD has its own O(h^2) bias from the curvature of the smoothed objective. Cost is counted in
+member-steps (a tangent step counted as one). Ends with one JSON line per estimator.
 """
 
 from __future__ import annotations
@@ -37,11 +42,13 @@ NAMES = ("eta_a", "eta_f", "mu_g")
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="front")
-    ap.add_argument("--repeats", type=int, default=8)
-    ap.add_argument("--pairs", type=int, default=3)
-    ap.add_argument("--fd-draws", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=6)
+    ap.add_argument("--pairs", type=int, default=2)
+    ap.add_argument("--fd-draws", type=int, default=8)
     ap.add_argument("--fd-step", type=float, default=0.3, help="h, in u units")
-    ap.add_argument("--at", default="1,1,0.5", help="eta_a,eta_f,mu_g")
+    ap.add_argument("--at", default="0.3,1.5,0.3", help="eta_a,eta_f,mu_g")
+    ap.add_argument("--ad-window-steps", default="80,320,1280")
+    ap.add_argument("--ad-windows", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cpu-devices", type=int, default=2)
     a = ap.parse_args(argv)
@@ -49,8 +56,12 @@ def main(argv=None):
     from snowjax.cli import host_devices
 
     host_devices(a.cpu_devices)  # before JAX's backend starts
+    import jax
+
+    from inversion.ad_gradient import WindowedTangents
     from inversion.fit import Evaluator, antithetic_gradient, to_unconstrained
     from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.quick_start import quick_initial
     from snowjax.cli import fit_settings
 
     profile = (load_default(a.profile) if a.profile in DEFAULT_PROFILES
@@ -70,8 +81,10 @@ def main(argv=None):
     members = np.concatenate([members, members[-1:].repeat(pad, 0)])
     t0 = time.perf_counter()
     ev = Evaluator(profile, base, spec)
-    losses, _, _, err = ev(members, transient=spec.spinup)
+    starts = ev.warm_states(quick_initial(), len(members))
+    losses, _, states, err = ev(members, starts, transient=spec.relax)
     wall = time.perf_counter() - t0
+    flow_steps = int(round((spec.relax + spec.average) / base.config.dt))
     if np.any(err[:len(members) - pad]):
         raise SystemExit(f"{int(np.sum(err != 0))} members failed; no figures")
     n_est = est.shape[0] // 2
@@ -92,7 +105,8 @@ def main(argv=None):
         print(f"{'d/du_' + name:8s} {g_mean[i]:10.4f} {g_scatter[i]:10.4f} "
               f"{g_std[:, i].mean():10.4f} {fd_mean[i]:10.4f} {fd_se[i]:9.4f} {z[i]:6.2f}")
     line = {
-        "benchmark": "estimator_bias_variance", "profile": a.profile, "at": a.at,
+        "benchmark": "estimator_bias_variance", "estimator": "smooth", "profile": a.profile,
+        "at": a.at,
         "u0": u0.tolist(), "smoothing": s, "fd_step": h, "repeats": a.repeats,
         "pairs": a.pairs, "fd_draws": a.fd_draws, "particles": int(ev.engine.column.n_mobile),
         "estimate_mean": g_mean.tolist(), "estimate_scatter": g_scatter.tolist(),
@@ -103,6 +117,34 @@ def main(argv=None):
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
     print(json.dumps(line), flush=True)
+    cost_smooth = 2 * a.pairs * flow_steps
+    for tau in (int(t) for t in a.ad_window_steps.split(",") if t.strip()):
+        t1 = time.perf_counter()
+        ad = WindowedTangents(ev, tau, min(4, tau))
+        first = jax.tree_util.tree_map(lambda x: x[:est.shape[0]], states)
+        res = ad(est, first, windows=a.ad_windows)
+        ad_wall = time.perf_counter() - t1
+        per = res.grad.reshape(2, a.repeats, a.pairs, 3).transpose(1, 0, 2, 3).reshape(
+            a.repeats, 2 * a.pairs, 3)  # [R, members of the estimate, 3]
+        ga = per.mean(1)
+        ga_std = per.std(1, ddof=1) / math.sqrt(per.shape[1])
+        ga_mean, ga_scatter = ga.mean(0), ga.std(0, ddof=1)
+        za = (ga_mean - fd_mean) / np.sqrt(ga_scatter ** 2 / a.repeats + fd_se ** 2)
+        cost_ad = cost_smooth + 2 * a.pairs * a.ad_windows * tau
+        print(f"AD, window {tau} steps x {a.ad_windows}: {ad_wall:.0f} s")
+        for i, name in enumerate(NAMES):
+            print(f"{'d/du_' + name:8s} {ga_mean[i]:10.4f} {ga_scatter[i]:10.4f} "
+                  f"{ga_std[:, i].mean():10.4f} {fd_mean[i]:10.4f} {fd_se[i]:9.4f} {za[i]:6.2f}")
+        print(json.dumps({
+            "benchmark": "estimator_bias_variance", "estimator": "ad", "window_steps": tau,
+            "windows": a.ad_windows, "at": a.at, "repeats": a.repeats, "pairs": a.pairs,
+            "estimate_mean": ga_mean.tolist(), "estimate_scatter": ga_scatter.tolist(),
+            "reported_std_mean": ga_std.mean(0).tolist(), "fd_reference": fd_mean.tolist(),
+            "fd_standard_error": fd_se.tolist(), "bias_z": za.tolist(),
+            "cost_member_steps": cost_ad, "smoothing_cost_member_steps": cost_smooth,
+            "variance_x_cost": (ga_scatter ** 2 * cost_ad).tolist(),
+            "smoothing_variance_x_cost": (g_scatter ** 2 * cost_smooth).tolist(),
+            "ad_wall_s": round(ad_wall, 1)}), flush=True)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvat
            "quadratic_hessian", "location_covariance", "partial_uncertainties", "plot_fit"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
+GRADIENTS = ("smooth", "ad")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,10 @@ class FitSpec:
     warm_start: bool = False  # True: continue each slot's flow (steady flows only)
     free: tuple = PARAMETERS  # parameters to fit; the others stay at their start values
     seed: int = 0
+    gradient: str = "smooth"  # "smooth" (antithetic pairs) or "ad" (inversion.ad_gradient)
+    ad_window: float = 0.032  # s, tau of the AD windows (restarted tangents)
+    ad_windows: int = 4  # AD windows per member and iteration
+    ad_snapshots: int = 4  # frames coarse-grained per AD window
 
     def __post_init__(self):
         starts = tuple(tuple(float(v) for v in s) for s in self.starts)
@@ -88,7 +93,14 @@ class FitSpec:
                      "curvature_step"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"fit: {name} must be > 0, got {getattr(self, name)}")
-        for name in ("pairs", "max_iter", "patience", "curvature_pairs"):
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"fit: gradient must be one of {GRADIENTS}, got {self.gradient!r}")
+        if not float(self.ad_window) > 0:
+            raise ValueError(f"fit: ad_window must be > 0 s, got {self.ad_window}")
+        if int(self.ad_windows) < 2:
+            raise ValueError(f"fit: ad_windows must be >= 2 (its scatter is the standard error), "
+                             f"got {self.ad_windows}")
+        for name in ("pairs", "max_iter", "patience", "curvature_pairs", "ad_snapshots"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         if self.spinup < 0:
@@ -139,6 +151,7 @@ class Evaluator:
         self.misfit = make_misfit(profile, height_mode=spec.height_mode,
                                   floor_m_s=spec.floor_m_s)
         self.n_data = int(dense_layer(profile)[1].shape[0])
+        self._ad = None  # the AD estimator, built on first use (spec.gradient == "ad")
 
     def warm_states(self, ws, batch: int):
         """``batch`` copies of the :class:`snowjax.engine.WarmStart` ``ws`` (a steady flow of
@@ -393,6 +406,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             losses = np.where(bad, fill, losses)
             g, g_std, loss, loss_std = antithetic_gradient(losses[:, 0], losses[:, 1], eps,
                                                            spec.smoothing)
+            if spec.gradient == "ad":  # the same members' flows, their windowed tangents
+                g, g_std = ad_gradient(ev, members, new_states, err, n_s)
             g = np.where(done[:, None], 0.0, g)
             ds["u"].values[it] = un
             ds["theta"].values[it] = to_physical(un, lo_hi)
@@ -442,6 +457,23 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     if out is not None:
         write_dataset(ds, out)
     return ds
+
+
+def ad_gradient(ev: Evaluator, members, states, err, n_starts: int):
+    """The AD estimate per start ([S, 3] gradient and standard error): the windowed tangents
+    (:class:`inversion.ad_gradient.WindowedTangents`) of every member that did not fail, at its
+    own u (so the mean over a start's members estimates the smoothed objective's gradient, as
+    the antithetic pairs do), averaged over its windows; pairs as in
+    :func:`inversion.ad_gradient.pair_mean_gradient`."""
+    from .ad_gradient import WindowedTangents, pair_mean_gradient
+
+    spec = ev.spec
+    if ev._ad is None:
+        steps = max(1, int(round(spec.ad_window / ev.config.dt)))
+        ev._ad = WindowedTangents(ev, steps, min(spec.ad_snapshots, steps))
+    bad = np.asarray(err).astype(bool)
+    est = ev._ad(members, states, windows=spec.ad_windows, skip=bad)
+    return pair_mean_gradient(est.grad.reshape(n_starts, -1, 3), ~bad.reshape(n_starts, -1))
 
 
 def heal_states(states, err, group: int):

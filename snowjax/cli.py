@@ -396,6 +396,12 @@ def fit(
                                         "its curvature batch again, every member from the "
                                         "initial state with the full spin-up, and rewrite the "
                                         "best values and uncertainties (iterates kept)"),
+    gradient: str = typer.Option("smooth", "--gradient", help="gradient estimator: smooth "
+                                 "(antithetic pairs of the smoothed misfit) | ad (forward-mode "
+                                 "tangents over windows of each member's flow; docs/INVERSION.md)"),
+    ad_window: float = typer.Option(None, "--ad-window", help="AD window tau [s] (default "
+                                    "0.032 s)"),
+    ad_windows: int = typer.Option(None, "--ad-windows", help="AD windows per member (>= 2)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
@@ -412,18 +418,18 @@ def fit(
         prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
         base, spec = fit_settings(quick)
         base = dataclasses.replace(base, seed=seed)
-        changes = {"height_mode": height_mode}
+        changes = {"height_mode": height_mode, "gradient": gradient}
         if starts is not None:
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
         for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
-                        ("spinup", spinup)):
+                        ("spinup", spinup), ("ad_window", ad_window), ("ad_windows", ad_windows)):
             if v is not None:
                 changes[name] = v
         spec = dataclasses.replace(spec, **changes)
         if height_mode not in ("absolute", "normalised"):
             _fail(f"--height-mode must be 'absolute' or 'normalised', got {height_mode!r}")
         typer.echo(f"fit: profile {prof.name or profile} ({prof.method}); {len(spec.starts)} "
-                   f"starts x {2 * spec.pairs} members per iteration"
+                   f"starts x {2 * spec.pairs} members per iteration, {spec.gradient} gradient"
                    + (" [quick: a 0.96 m long column]" if quick else ""))
         initial, source = None, ""
         if warm_from is None and quick:
