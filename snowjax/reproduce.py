@@ -45,6 +45,26 @@ def _job_json(job: Job) -> str:
         job.spec)), "depends": job.depends, "extra": job.extra}, sort_keys=True)
 
 
+def _same_job(stored: str | None, job: Job) -> bool:
+    """Whether ``stored`` (a file's ``reproduce_job``) describes ``job``. The specs are compared
+    as RunSpecs, so a file written before a Config option existed (its JSON lacks the field,
+    which takes its default) still counts as the same job."""
+    from .io import spec_from_json
+
+    if stored is None:
+        return False
+    if stored == _job_json(job):
+        return True
+    try:
+        rec = json.loads(stored)
+        spec = spec_from_json(json.dumps(rec["spec"]))
+    except (ValueError, KeyError, TypeError):
+        return False
+    return (rec.get("key") == job.key and rec.get("study") == job.study
+            and rec.get("depends") == job.depends and rec.get("extra") == job.extra
+            and spec == job.spec)
+
+
 def _failure(out: Path, job: Job) -> str | None:
     """The recorded error of a failed run of exactly ``job``, if any."""
     path = out / f"{job.key}.failed.json"
@@ -54,7 +74,7 @@ def _failure(out: Path, job: Job) -> str | None:
         rec = json.loads(path.read_text())
     except ValueError:
         return None
-    return rec["error"] if rec.get("job") == _job_json(job) else None
+    return rec["error"] if _same_job(rec.get("job"), job) else None
 
 
 def job_done(path: Path, job: Job) -> bool:
@@ -67,7 +87,7 @@ def job_done(path: Path, job: Job) -> bool:
         ds = read_dataset(path)
     except Exception:  # noqa: BLE001 - an unreadable file is simply redone
         return False
-    return (ds.attrs.get("reproduce_job") == _job_json(job)
+    return (_same_job(ds.attrs.get("reproduce_job"), job)
             and ds.attrs.get("status") in ("complete", "not-steady"))
 
 

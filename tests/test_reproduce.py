@@ -407,3 +407,24 @@ def test_cli_reproduce_rejects_a_bad_seed_count(tmp_path):
     res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path),
                                    "--seeds", "0"])
     assert res.exit_code == 2 and "--seeds must be >= 1" in res.output
+
+
+def test_a_job_written_before_a_config_option_existed_is_still_the_same_job():
+    """A file's ``reproduce_job`` from before an option was added lacks that Config field; it
+    takes its default, so the finished job is not redone (string equality redid all 27 shipped
+    full-size jobs). A real difference (another seed, mu_g or key) still counts."""
+    job = {j.key: j for j in R.jobs(R.QUICK)}["scenario_3"]
+    rec = json.loads(R._job_json(job))
+    for field in ("time_step", "bonded_dashpot", "bond_moment_factor"):
+        del rec["spec"]["config"][field]
+    old = json.dumps(rec)
+    assert old != R._job_json(job) and R._same_job(old, job)
+    for path, value in ((("spec", "seed"), 1), (("spec", "ground_friction"), 0.4),
+                        (("key",), "scenario_4")):
+        other = json.loads(old)
+        d = other
+        for k in path[:-1]:
+            d = d[k]
+        d[path[-1]] = value
+        assert not R._same_job(json.dumps(other), job), path
+    assert not R._same_job(None, job) and not R._same_job("{not json", job)
