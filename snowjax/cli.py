@@ -54,6 +54,8 @@ def run(
     width: float = typer.Option(0.05, "--width", help="smooth-rule relative width"),
     dtype: str = typer.Option("float32", "--dtype", help="float32 | float64"),
     dt: float = typer.Option(None, "--dt", help="time step [s] (default 1e-4)"),
+    time_step: str = typer.Option("fixed", "--time-step", help="fixed (--dt) | pfc-auto (PFC's "
+                                  "automatic rule, 1.72e-4 s with the defaults)"),
     t_max: float = typer.Option(None, "--t-max", help="longest transient before recording [s]"),
     quick: bool = typer.Option(False, "--quick", help="small system, short run (CI-sized)"),
     from_file: Path = typer.Option(None, "--from", help="rerun the spec stored in a result file"),
@@ -101,8 +103,10 @@ def run(
         if t_max is not None:
             changes["t_max"] = t_max
             changes["t_min"] = min(spec.t_min, t_max)
-        cfg_changes = {"dtype": dtype}
+        cfg_changes = {"dtype": dtype, "time_step": time_step}
         if dt is not None:
+            if time_step != "fixed":
+                _fail("--dt needs --time-step fixed (pfc-auto chooses the step itself)")
             cfg_changes["dt"] = dt
         changes["config"] = spec.config.replace(**cfg_changes)
         if from_file is None:

@@ -62,6 +62,13 @@ class WarmStart(NamedTuple):
                    time=float(state.time))
 
 
+def spec_sigma_ref(spec: RunSpec, total_mass: float) -> float:
+    """<sigma> [Pa] of ``spec``: its ``sigma_ref``, or the set-up's lithostatic estimate."""
+    if spec.sigma_ref is not None:
+        return float(spec.sigma_ref)
+    return reference_stress(total_mass, spec.config, spec.params)
+
+
 def make_params(spec: RunSpec, total_mass: float) -> tuple[Params, float]:
     """Params of ``spec`` with F_a and sigma_b from (eta_a, eta_f) through <sigma>, and <sigma>.
 
@@ -70,7 +77,7 @@ def make_params(spec: RunSpec, total_mass: float) -> tuple[Params, float]:
     Returns:
       (Params, sigma_ref [Pa]).
     """
-    sigma_ref = reference_stress(total_mass, spec.config, spec.params)
+    sigma_ref = spec_sigma_ref(spec, total_mass)
     f_a, sigma_b = cohesion_from_eta(spec.eta_a, spec.eta_f, sigma_ref, spec.config.r_mean)
     p = spec.params._replace(bond_force=f_a, bond_strength=sigma_b,
                              ground_friction=spec.ground_friction)
@@ -180,7 +187,7 @@ class BatchEngine:
     def _retarget(self, spec: RunSpec) -> None:
         self.spec = spec
         self.total_mass = float(jnp.sum(jnp.where(self.system.mobile, self.system.mass, 0.0)))
-        self.sigma_ref = reference_stress(self.total_mass, self.config, spec.params)
+        self.sigma_ref = spec_sigma_ref(spec, self.total_mass)
         if getattr(self, "_table", None) is None:
             self._table = self.sim.builder.allocate(jnp.asarray(self.column.position,
                                                                 self.dtype))

@@ -142,7 +142,8 @@ def result_to_dataset(result) -> xr.Dataset:
         "eta_f": float(spec.eta_f),
         "mu_g": float(spec.ground_friction),
         "sigma_ref_Pa": float(result.sigma_ref),
-        "sigma_ref_definition": "lithostatic depth average M g cos(theta) / (2 L) of the set-up",
+        "sigma_ref_definition": ("lithostatic depth average M g cos(theta) / (2 L) of the set-up"
+                                 if spec.sigma_ref is None else "given (RunSpec.sigma_ref)"),
         "bond_force_F_a_N": float(p.bond_force),
         "bond_strength_sigma_b_Pa": float(p.bond_strength),
         "rule": spec.rule,

@@ -105,6 +105,7 @@ _DP_MODES = (0, 1, 2, 3)
 _GROUND_MASS = ("harmonic", "ball")
 _FORMATION = ("every-step", "after-breakage")
 _BONDED_DASHPOT = ("linear", "linear+bond")
+_TIME_STEP = ("fixed", "pfc-auto")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +118,8 @@ class Config:
       ground_radius: r_g of the fixed ground disks [m]; length must be a multiple of 2 r_g.
       volume_fraction, n_particles: target packing fraction [-], or the number of flowing disks.
       density: particle density [kg m-3]. dtype: "float32" or "float64".
-      dt: time step [s], below :func:`snowjax.stability.critical_time_step`.
+      dt: time step [s], below :func:`snowjax.stability.critical_time_step`; time_step:
+        "fixed" (``dt``) or "pfc-auto" (``dt`` set to :func:`snowjax.stability.pfc_time_step`).
       skin: neighbour skin [m] (cutoff 2 r_max + skin); rebuild_safety: rebuild at
         (1 - rebuild_safety) skin, a full skin is an error.
       capacity_multiplier, row_headroom: head room of the table's cells (factor) and rows (slots).
@@ -152,6 +154,7 @@ class Config:
     formation_interval: int = 1
     bond_moment_factor: float = 1.0
     bonded_dashpot: str = "linear"
+    time_step: str = "fixed"
 
     def __post_init__(self):
         def positive(name):
@@ -202,6 +205,13 @@ class Config:
         if self.bonded_dashpot not in _BONDED_DASHPOT:
             raise ParameterError(f"Config.bonded_dashpot must be one of {_BONDED_DASHPOT}, got "
                                  f"{self.bonded_dashpot!r}")
+        if self.time_step not in _TIME_STEP:
+            raise ParameterError(f"Config.time_step must be one of {_TIME_STEP}, got "
+                                 f"{self.time_step!r}")
+        if self.time_step == "pfc-auto":
+            from .stability import pfc_time_step
+
+            object.__setattr__(self, "dt", pfc_time_step(self))
         if not 0.0 <= self.rebuild_safety < 1.0:
             raise ParameterError(
                 f"Config.rebuild_safety must be in [0, 1), got {self.rebuild_safety}"

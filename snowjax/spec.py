@@ -26,6 +26,9 @@ class RunSpec:
       record_interval: chunk length and snapshot interval [s]; record_duration [s].
       steady_window, steady_tolerance: the plateau test (:func:`snowjax.rollout.steady_state`).
       name: a label; params: the other Table 1 values (F_a, sigma_b, mu_g come from the fields).
+      sigma_ref: <sigma> [Pa] that turns (eta_a, eta_f) into (F_a, sigma_b); None: the set-up's
+        lithostatic estimate M g cos(theta) / (2 L); a number, e.g. the depth-averaged stress
+        measured in the steady flow (:func:`snowjax.sigma_loop.calibrate_sigma`), is used as is.
 
     Example::
 
@@ -48,6 +51,7 @@ class RunSpec:
     steady_tolerance: float = 0.03
     name: str = "custom"
     params: Params = Params()
+    sigma_ref: float | None = None
 
     def __post_init__(self):
         for nm in ("eta_a", "eta_f"):
@@ -60,5 +64,9 @@ class RunSpec:
         for nm in ("record_interval", "record_duration", "t_max"):
             if not getattr(self, nm) > 0:
                 raise ParameterError(f"{nm} must be > 0 s, got {getattr(self, nm)}")
+        if self.sigma_ref is not None and not (self.sigma_ref > 0 and math.isfinite(
+                self.sigma_ref)):
+            raise ParameterError(f"sigma_ref must be None (lithostatic) or in (0, inf) Pa, got "
+                                 f"{self.sigma_ref}")
         if self.t_min < 0 or self.t_min > self.t_max:
             raise ParameterError(f"t_min must be in [0, t_max={self.t_max}], got {self.t_min}")

@@ -6,6 +6,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from snowjax.contact import bond_geometry
@@ -116,10 +117,87 @@ def test_the_bonded_dashpot_can_include_the_bond_stiffness():
 def test_the_defaults_are_todays_reading_and_bad_options_are_refused():
     cfg = config64()
     assert (cfg.bond_formation, cfg.formation_interval, cfg.bond_moment_factor,
-            cfg.bonded_dashpot) == ("every-step", 1, 1.0, "linear")
+            cfg.bonded_dashpot, cfg.time_step) == ("every-step", 1, 1.0, "linear", "fixed")
     for bad, match in ((dict(bond_formation="sometimes"), "bond_formation must be one of"),
                        (dict(formation_interval=0), "formation_interval must be an integer"),
                        (dict(bond_moment_factor=1.5), r"bond_moment_factor must be in \[0, 1\]"),
                        (dict(bonded_dashpot="bond"), "bonded_dashpot must be one of")):
         with pytest.raises(ParameterError, match=match):
             config64(**bad)
+
+
+def test_pfc_auto_time_step_is_pfcs_rule_for_a_bonded_light_disk():
+    """(e) PFC's automatic step written out for the defaults: the lightest disk (r 0.032 m,
+    rho 500: m = 1.608 kg/m, I = m r^2 / 2) with four bonded contacts; translation k_t =
+    4 (k_n + k_s + kb_n A_b + kb_s A_b) = 4 (1 + 2 + 1 + 2) MN/m (kappa = k_n / k_s = 0.5),
+    rotation k_r = 4 ((k_s + kb_s A_b) r^2 + kb_n I_b), kb_n I_b = E_b / (2 r) 2 r^3 / 3; 0.8
+    times the smaller sqrt(m / k) (here the rotation's). Above snowjax's conservative limit,
+    so check_time_step accepts it only for time_step 'pfc-auto' and the same stiffnesses."""
+    from snowjax.params import Config, Params
+    from snowjax.stability import check_time_step, critical_time_step, pfc_time_step
+
+    r = 0.032
+    m = 500.0 * math.pi * r * r
+    k_t = 4 * 6e6
+    k_r = 4 * (4e6 * r * r + 1e6 / (2 * r) * 2 * r**3 / 3)
+    want = 0.8 * min(math.sqrt(m / k_t), math.sqrt(0.5 * m * r * r / k_r))
+    cfg = Config(time_step="pfc-auto")
+    assert cfg.dt == pytest.approx(want, rel=1e-12) == pytest.approx(1.7232e-4, rel=1e-4)
+    assert cfg.replace(length=0.96).dt == cfg.dt  # the set-up's size does not matter
+    assert cfg.dt > critical_time_step(cfg) > Config().dt
+    assert check_time_step(cfg) == cfg.dt
+    with pytest.raises(ParameterError, match="above the stability limit"):
+        check_time_step(Config(dt=cfg.dt))
+    with pytest.raises(ParameterError, match="these parameters need"):
+        check_time_step(cfg, Params(youngs_modulus=4e6))
+    assert pfc_time_step(cfg, Params(youngs_modulus=4e6, bond_youngs_modulus=4e6)) == \
+        pytest.approx(cfg.dt / 2, rel=1e-12)
+    with pytest.raises(ParameterError, match="time_step must be one of"):
+        Config(time_step="auto")
+
+
+def test_the_measured_sigma_loop_converges_on_a_small_column():
+    """(b) <sigma> as the paper defines it: the loop starts from the lithostatic estimate, each
+    run uses the previous run's measured depth-averaged pressure, and it stops once they agree
+    within 5 % (scenario 3's eta on the 0.96 m x 0.8 m column, 1 s + 0.5 s per run: 1512 ->
+    2002 -> 1095 -> 1104 Pa, measured 2026-12-18). The last run's F_a and sigma_b are the
+    targeted (eta_a, eta_f) through that <sigma> (paper Eqs 3-4)."""
+    import dataclasses
+
+    from snowjax.cli import quick_spec
+    from snowjax.engine import engine_for
+    from snowjax.run import RunSpec
+    from snowjax.sigma_loop import calibrate_sigma
+
+    spec = quick_spec(RunSpec(eta_a=2.2, eta_f=0.9, ground_friction=0.5))
+    spec = dataclasses.replace(spec, t_min=1.0, t_max=1.0, record_duration=0.5,
+                               steady_window=0.5)
+    cal = calibrate_sigma(spec, tolerance=0.05, max_runs=5, log=lambda s: None)
+    assert cal.converged and 2 <= len(cal.history) <= 5
+    used = [u for u, _ in cal.history]
+    measured = [m for _, m in cal.history]
+    assert used[0] == pytest.approx(engine_for(spec).sigma_ref, rel=1e-12)  # lithostatic
+    assert used[1:] == pytest.approx(measured[:-1], rel=1e-12)
+    assert abs(measured[-1] - used[-1]) <= 0.05 * used[-1]
+    assert abs(used[-1] / used[0] - 1) > 0.05  # the flow's stress is not the estimate
+    p, r_mean = cal.result.params, spec.config.r_mean
+    assert float(p.bond_force) == pytest.approx(cal.sigma_ref * 2 * r_mean / 2.2, rel=1e-6)
+    assert float(p.bond_strength) == pytest.approx(cal.sigma_ref / 0.9, rel=1e-6)
+    assert cal.result.spec.sigma_ref == cal.sigma_ref
+
+
+def test_measured_sigma_is_the_mean_pressure_below_the_flow_height():
+    from types import SimpleNamespace
+
+    from snowjax.sigma_loop import measured_sigma
+
+    y = np.arange(10) * 0.1
+    prof = SimpleNamespace(height=y, pressure=np.where(y <= 0.5, 1000.0 * (1 - y / 0.5), 7e5),
+                           flow_height=0.5)
+    assert measured_sigma(prof) == pytest.approx(1000.0 * np.mean(1 - y[:6] / 0.5))
+    with pytest.raises(ValueError, match="no pressure bin"):
+        measured_sigma(SimpleNamespace(height=y, pressure=np.full(10, np.nan), flow_height=0.5))
+    with pytest.raises(ParameterError, match="sigma_ref must be None"):
+        from snowjax.run import RunSpec
+
+        RunSpec(sigma_ref=-1.0)

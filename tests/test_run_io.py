@@ -122,6 +122,8 @@ def test_plot_writes_png(quick_file, tmp_path):
         (["--scenario", "9"], "1 to 7"),
         (["--dt", "0.01"], "stability limit"),
         (["--rule", "fuzzy"], "unknown bond rule"),
+        (["--time-step", "pfc-auto", "--dt", "1e-4"], "--dt needs --time-step fixed"),
+        (["--time-step", "auto"], "time_step must be one of"),
     ],
 )
 def test_cli_bad_input(args, needle, tmp_path):
