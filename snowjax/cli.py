@@ -79,6 +79,10 @@ def run(
 
     if not checkpoint_every > 0:
         _fail(f"--checkpoint-every must be > 0 s, got {checkpoint_every}")
+    if dtype == "float64":  # before any JAX array exists
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
     try:
         if from_file is not None:
             spec = spec_from_dataset(read_result(from_file, attrs=("snowjax_spec",)))

@@ -20,7 +20,7 @@ import numpy as np
 from .barrier import stored
 from .forces import PairEnd, pair_law
 from .neighbors import displacement_criterion
-from .params import Config
+from .params import Config, ParameterError
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
 from .table import TableBuilder, remap_table_history, table_builder
@@ -69,6 +69,11 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     rebuilds; batched drivers (:class:`snowjax.engine.BatchEngine`) decide outside ``vmap``
     with :func:`needs_rebuild` (docs/NOTES.md §4).
     """
+    if config.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ParameterError(
+            "Config.dtype 'float64' needs JAX's 64-bit mode, which is off (JAX would silently "
+            "compute in float32): call jax.config.update('jax_enable_x64', True) before making "
+            "any JAX array (snowjax run/sweep --dtype float64 do this), or use 'float32'")
     n = int(system.radius.shape[0])
     builder = table_builder(config, np.asarray(system.radius), np.asarray(system.mass),
                             np.asarray(system.mobile))

@@ -183,3 +183,35 @@ def test_negative_radius():
 def test_unknown_scenario():
     with pytest.raises(ParameterError, match="1 to 7"):
         get_scenario(8)
+
+
+def test_float64_without_jax_x64_is_refused_and_the_cli_turns_x64_on(tmp_path):
+    """Without JAX's 64-bit mode a float64 Config silently ran in float32; now the simulator
+    refuses it, and ``snowjax run --dtype float64`` switches the mode on and runs. Both in
+    fresh processes (this suite runs with x64 on)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_ENABLE_X64": "0"}
+    code = ("from snowjax.params import Config, ParameterError\n"
+            "from snowjax.setup import build_column\n"
+            "from snowjax.step import simulator\n"
+            "from snowjax.rules import ExactRule\n"
+            "cfg = Config(length=0.96, height=0.4, dtype='float64')\n"
+            "try:\n"
+            "    simulator(build_column(cfg, 0).system, cfg, ExactRule())\n"
+            "except ParameterError as e:\n"
+            "    print('refused:', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert "refused: Config.dtype 'float64' needs JAX's 64-bit mode" in out.stdout, out.stderr
+    path = tmp_path / "f64.nc"
+    cli = ("import sys, jax\nfrom snowjax.cli import app\ntry:\n    app()\n"
+           "except SystemExit as e:\n    print('exit', e.code, 'x64', jax.config.jax_enable_x64)\n")
+    res = subprocess.run([sys.executable, "-c", cli, "run", "--quick", "--dtype", "float64",
+                          "--t-max", "0.05", "--no-progress", "--out", str(path)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    # the run got past the simulator's refusal, so it computed in float64
+    assert "exit 0 x64 True" in res.stdout, res.stdout + res.stderr
+    assert path.exists()
