@@ -16,12 +16,13 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-from .params import Config
+from .params import Config, Params
 from .scenarios import SCENARIOS
 from .setup import Start
 from .spec import RunSpec
 
-__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "PAPER_BONDS", "SETUP_FLOW_HEIGHT"]
+__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "with_reading", "PAPER_BONDS",
+           "SETUP_FLOW_HEIGHT"]
 
 # What the paper's text says beyond PaperReport: bonds (qualitative) and heights [m].
 PAPER_BONDS = {
@@ -50,6 +51,7 @@ class Mode:
     hold_duration: float
     profile_window: float
     record_interval: float = 0.1
+    params: Params = Params()  # the Table 1 values besides F_a, sigma_b, mu_g (a reading's)
 
 
 FULL = Mode(
@@ -88,7 +90,30 @@ def _spec(mode: Mode, name: str, eta_a, eta_f, mu_g, start: Start, fixed: float 
     if fixed is not None:  # a fixed duration, recording after it
         times.update(t_min=fixed, t_max=fixed)
     return RunSpec(eta_a=eta_a, eta_f=eta_f, ground_friction=mu_g, start=start,
-                   config=mode.config, record_interval=mode.record_interval, name=name, **times)
+                   config=mode.config, params=mode.params, record_interval=mode.record_interval,
+                   name=name, **times)
+
+
+def with_reading(mode: Mode, config: dict | None = None, params: dict | None = None) -> Mode:
+    """``mode`` under another reading of the paper: its Config and Params fields replaced.
+
+    Example::
+
+        with_reading(FULL, config={"bond_formation": "after-breakage"},
+                     params={"stiffness_ratio": 2.0})
+    """
+    config, params = dict(config or {}), dict(params or {})
+    unknown = sorted(set(config) - set(Config.__dataclass_fields__)) + sorted(
+        f"params.{k}" for k in set(params) - set(Params._fields))
+    if unknown:
+        raise ValueError(f"unknown setting(s) {unknown}; Config fields: "
+                         f"{sorted(Config.__dataclass_fields__)}; Params fields: "
+                         f"{sorted(Params._fields)}")
+    taken = sorted({"bond_force", "bond_strength", "ground_friction"} & set(params))
+    if taken:
+        raise ValueError(f"params {taken} are set by each job (eta_a, eta_f, mu_g)")
+    return dataclasses.replace(mode, config=mode.config.replace(**config),
+                               params=mode.params._replace(**params))
 
 
 def jobs(mode: Mode, seeds: int = 1) -> list[Job]:

@@ -204,6 +204,11 @@ def reproduce(
                                 "batches over (0: JAX's default)"),
     seeds: int = typer.Option(1, "--seeds", help="packing seeds 0..N-1 per job; table.csv "
                               "gives means and <column>_spread (std over seeds)"),
+    settings: list[str] = typer.Option(None, "--set", help="a reading: KEY=VALUE for a Config "
+                                       "field (bond_formation=after-breakage, time_step=pfc-auto"
+                                       ", bond_moment_factor=0.5, bonded_dashpot=linear+bond, "
+                                       "dt=5e-5) or params.KEY=VALUE (params.stiffness_ratio=2); "
+                                       "repeatable; use a directory per reading"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
     if batch_size < 1:
@@ -213,16 +218,41 @@ def reproduce(
     if devices < 0:
         _fail(f"--cpu-devices must be >= 0, got {devices}")
     host_devices(devices)
+    from .catalogue import FULL, QUICK, with_reading
     from .reproduce import reproduce as run_all
 
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
     try:
-        summary = run_all(out, quick=quick, only=keys, progress=progress, log=typer.echo,
+        cfg, par = _settings(settings or [])
+        mode = with_reading(QUICK if quick else FULL, cfg, par)
+        summary = run_all(out, mode=mode, only=keys, progress=progress, log=typer.echo,
                           batch_size=batch_size, seeds=seeds)
     except ValueError as e:
         _fail(str(e))
     if summary.interrupted:
         raise typer.Exit(130)
+
+
+def _settings(items: list[str]) -> tuple[dict, dict]:
+    """``--set`` items KEY=VALUE -> (Config changes, Params changes); numbers are parsed."""
+    cfg, par = {}, {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key or not text:
+            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        value: object = text
+        for kind in (int, float):
+            try:
+                value = kind(text)
+                break
+            except ValueError:
+                continue
+        if key.startswith("params."):
+            par[key[len("params."):]] = float(value) if not isinstance(value, str) else value
+        else:
+            cfg[key] = value
+    return cfg, par
 
 
 def _floats(text: str, name: str) -> tuple:

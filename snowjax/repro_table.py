@@ -182,6 +182,20 @@ def _fmt(v, digits=3):
     return str(v)
 
 
+def reading(mode: Mode) -> str:
+    """The settings of ``mode`` that differ from the defaults (beyond the column's size), in
+    words: "the defaults" or "bond_formation = after-breakage, stiffness_ratio = 2"."""
+    from .params import Config, Params
+
+    sizes = {"length", "height", "n_particles", "dtype"}
+    base_cfg, base_p = Config(), Params()
+    diff = [f"{k} = {getattr(mode.config, k)}" for k in Config.__dataclass_fields__
+            if k not in sizes and getattr(mode.config, k) != getattr(base_cfg, k)]
+    diff += [f"{k} = {getattr(mode.params, k):g}" for k in Params._fields
+             if float(getattr(mode.params, k)) != float(getattr(base_p, k))]
+    return ", ".join(diff) if diff else "the defaults"
+
+
 def _write_csv(path: Path, columns, rows):
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "w", newline="") as f:
@@ -212,6 +226,7 @@ def write_table(rows: list[dict], out: Path, mode: Mode, wall_time: float,
     cfg = mode.config
     lines = [
         f"# snowjax reproduction of Ligneau, Sovilla & Gaume ({mode.name} mode)", "",
+        f"Reading of the paper's unstated choices: {reading(mode)}.", "",
         f"Column {cfg.length} m x {cfg.height} m (paper: 3.2 m x 2.5 m). Wall time: "
         f"{wall_time:.0f} s for the last invocation, {sim_wall:.0f} s summed over the runs in "
         "the files. Each cell: paper / snowjax (relative difference); '-' where the paper "

@@ -25,14 +25,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .analysis import SHAPE_EQUIVALENT, classify_shape, profile_metrics
-from .catalogue import FULL, QUICK, Job, Mode, jobs
+from .catalogue import FULL, QUICK, Job, Mode, jobs, with_reading
 from .params import LinearRamp, cohesion_from_eta
 from .plot import plot_fig7, plot_fig10, plot_scenario_job
 from .repro_table import TABLE_COLUMNS, failed_row, seed_rows, table_row, write_table
 from .setup import Start
 
 __all__ = [
-    "Mode", "QUICK", "FULL", "Job", "jobs", "reproduce", "profile_metrics",
+    "Mode", "QUICK", "FULL", "Job", "jobs", "with_reading", "reproduce", "profile_metrics",
     "classify_shape", "TABLE_COLUMNS", "SHAPE_EQUIVALENT", "job_done", "failed_row",
     "seed_rows",
 ]

@@ -428,3 +428,30 @@ def test_a_job_written_before_a_config_option_existed_is_still_the_same_job():
         d[path[-1]] = value
         assert not R._same_job(json.dumps(other), job), path
     assert not R._same_job(None, job) and not R._same_job("{not json", job)
+
+
+def test_a_reading_changes_every_job_and_is_named_in_the_table(tmp_path):
+    """``with_reading`` (``--set``) puts other Config and Params values into every job's spec; the
+    table says which; the same directory under the default reading redoes the job (the spec
+    differs), and bad settings are refused with the allowed names."""
+    mode = R.with_reading(_tiny_mode(), config={"bond_formation": "after-breakage"},
+                          params={"stiffness_ratio": 2.0})
+    quiet = dict(progress=False, log=lambda s: None, only=["fig7b_v3"])
+    R.reproduce(tmp_path, mode=mode, **quiet)
+    ds = read_dataset(tmp_path / "fig7b_v3.nc")
+    spec = json.loads(ds.attrs["reproduce_job"])["spec"]
+    assert spec["config"]["bond_formation"] == "after-breakage"
+    assert spec["params"]["stiffness_ratio"] == 2.0
+    assert "bond_formation = after-breakage, stiffness_ratio = 2" in \
+        (tmp_path / "table.md").read_text()
+    again = R.reproduce(tmp_path, mode=_tiny_mode(), **quiet)
+    assert again.ran == ["fig7b_v3"]
+    assert "Reading of the paper's unstated choices: the defaults" in \
+        (tmp_path / "table.md").read_text()
+    for args, needle in ((["--set", "bogus=1"], "unknown setting"),
+                         (["--set", "nokey"], "KEY=VALUE"),
+                         (["--set", "params.bond_force=3"], "set by each job"),
+                         (["--set", "bond_formation=sometimes"], "bond_formation must be one of")):
+        res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
+                                       "--no-progress", *args])
+        assert res.exit_code == 2 and needle in res.output, (args, res.output)
