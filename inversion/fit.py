@@ -123,6 +123,18 @@ class FitSpec:
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
+    def same_as(self, stored: str | None) -> bool:
+        """Whether ``stored`` (a fit file's ``snowjax_fit``) holds these settings; a setting
+        added since the file was written counts at its default."""
+        if stored is None:
+            return False
+        if stored == self.to_json():
+            return True
+        try:
+            return FitSpec(**json.loads(stored)) == self
+        except (ValueError, TypeError):
+            return False
+
 
 # -- the simulator side --------------------------------------------------------------------
 
@@ -310,7 +322,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ``redo_curvature``: with a finished ``out``, run its curvature batch again (every member
     from ``initial``, or cold, with the full ``spinup``; the iterates are kept) and rewrite the
     best values and uncertainties; a file still iterating is resumed as usual."""
-    from snowjax.io import read_result, spec_to_json, write_dataset
+    from snowjax.io import read_result, same_spec, write_dataset
 
     if base.rule != "smooth":
         raise ValueError("fit: the gradient needs the smooth bond rule (RunSpec.rule='smooth')")
@@ -324,13 +336,13 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     if out is not None and out.exists():
         ds = read_result(out, attrs=("snowjax_fit",))
         differ = []
-        if ds.attrs.get("snowjax_fit") != spec.to_json():
+        if not spec.same_as(ds.attrs.get("snowjax_fit")):
             stored = json.loads(ds.attrs.get("snowjax_fit", "{}"))
             now = json.loads(spec.to_json())
             keys = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
             differ.append("fit settings (" + ", ".join(
                 f"{k}: {stored.get(k)!r} in the file, {now.get(k)!r} now" for k in keys) + ")")
-        if ds.attrs.get("snowjax_spec") != spec_to_json(base):
+        if not same_spec(ds.attrs.get("snowjax_spec"), base):
             differ.append("simulation settings (the RunSpec)")
         if not _same_profile(ds, profile):
             differ.append(f"profile (the file fits {ds.attrs.get('profile_name', '?')!r}, this "

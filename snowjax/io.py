@@ -77,6 +77,19 @@ def spec_to_json(spec) -> str:
     return json.dumps(_jsonable(d), sort_keys=True)
 
 
+def same_spec(stored: str | None, spec) -> bool:
+    """Whether ``stored`` (a file's ``snowjax_spec`` JSON) is ``spec``, compared as RunSpecs: a
+    file written before an option existed lacks that field, which then takes its default."""
+    if stored is None:
+        return False
+    if stored == spec_to_json(spec):
+        return True
+    try:
+        return spec_from_json(stored) == spec
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
 def spec_from_json(text: str):
     from .spec import RunSpec
 

@@ -49,7 +49,7 @@ def _same_job(stored: str | None, job: Job) -> bool:
     """Whether ``stored`` (a file's ``reproduce_job``) describes ``job``. The specs are compared
     as RunSpecs, so a file written before a Config option existed (its JSON lacks the field,
     which takes its default) still counts as the same job."""
-    from .io import spec_from_json
+    from .io import same_spec
 
     if stored is None:
         return False
@@ -57,12 +57,11 @@ def _same_job(stored: str | None, job: Job) -> bool:
         return True
     try:
         rec = json.loads(stored)
-        spec = spec_from_json(json.dumps(rec["spec"]))
-    except (ValueError, KeyError, TypeError):
+    except ValueError:
         return False
-    return (rec.get("key") == job.key and rec.get("study") == job.study
+    return (isinstance(rec, dict) and rec.get("key") == job.key and rec.get("study") == job.study
             and rec.get("depends") == job.depends and rec.get("extra") == job.extra
-            and spec == job.spec)
+            and same_spec(json.dumps(rec.get("spec")), job.spec))
 
 
 def _failure(out: Path, job: Job) -> str | None:

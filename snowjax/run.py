@@ -175,7 +175,7 @@ def run_to_file(spec: RunSpec, out, progress: bool = True, overwrite: bool = Fal
     """
     import json
 
-    from .io import read_result, result_to_dataset, spec_to_json, write_dataset
+    from .io import read_result, result_to_dataset, same_spec, spec_to_json, write_dataset
 
     out = Path(out)
     cpath = ckpt.checkpoint_path(out)
@@ -186,8 +186,8 @@ def run_to_file(spec: RunSpec, out, progress: bool = True, overwrite: bool = Fal
     elif out.exists():
         ds = read_result(out)
         old = ds.attrs.get("snowjax_spec")
-        if old != spec_to_json(spec):
-            diff = ckpt.differences(json.loads(old), json.loads(spec_to_json(spec)))
+        if not same_spec(old, spec):
+            diff = ckpt.differences(json.loads(old or "{}"), json.loads(spec_to_json(spec)))
             raise ValueError(f"{out} holds another run ({'; '.join(diff)}); use another --out, "
                              "or --overwrite to replace it")
         if ds.attrs.get("status") != "interrupted":

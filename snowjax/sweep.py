@@ -112,6 +112,26 @@ class SweepSpec:
             key["points"] = [list(ix) for ix in self.points]
         return json.dumps(key, sort_keys=True)
 
+    def same_as(self, stored: str | None) -> bool:
+        """Whether ``stored`` (a file's ``snowjax_sweep``) is this sweep: the same grids and
+        points, and the same shared spec as RunSpecs (options added since count at their
+        defaults)."""
+        from .io import same_spec
+
+        if stored is None:
+            return False
+        if stored == self.key():
+            return True
+        try:
+            old, now = json.loads(stored), json.loads(self.key())
+        except ValueError:
+            return False
+        if not isinstance(old, dict) or "base" not in old:
+            return False
+        base = old.pop("base")
+        now.pop("base")
+        return old == now and same_spec(json.dumps(base), self.base)
+
 
 def _batch_size(sw: SweepSpec, ndev: int, live: int | None = None) -> int:
     """Members per compiled batch: ``sw.batch_size`` (or ``live``) rounded up to a multiple of

@@ -112,7 +112,7 @@ def read_existing(path: Path, sw) -> xr.Dataset:
     from .io import read_result
 
     ds = read_result(path, attrs=("snowjax_sweep",))
-    if ds.attrs.get("snowjax_sweep") != sw.key():
+    if not sw.same_as(ds.attrs.get("snowjax_sweep")):
         raise ValueError(f"{path} holds a different sweep (grids or shared spec differ); "
                          "use another --out or delete it")
     for name in ("status", "warm_from"):

@@ -2,13 +2,12 @@
 command from today's settings, on the column the quick fit builds, steady, and in the field
 profiles' speed range."""
 
-import json
 
 import numpy as np
 import pytest
 
 from inversion.quick_start import QUICK_START, quick_initial, quick_start_spec
-from snowjax.io import read_dataset, spec_to_json
+from snowjax.io import read_dataset, spec_from_json
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +17,9 @@ def shipped():
 
 
 def test_the_shipped_state_is_what_the_command_makes_today(shipped):
-    # the same spec as `python -m inversion.quick_start` would run now (else: remake the file)
-    assert json.loads(shipped.attrs["snowjax_spec"]) == json.loads(spec_to_json(quick_start_spec()))
+    # the same spec as `python -m inversion.quick_start` would run now (else: remake the file);
+    # compared as RunSpecs, so options added since the file was made count at their defaults
+    assert spec_from_json(shipped.attrs["snowjax_spec"]) == quick_start_spec()
     assert shipped.attrs["status"] == "complete"  # passed the steady-state test
 
 
