@@ -23,3 +23,18 @@ def _release_compiled_executables():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    """With ``SNOWJAX_MAPS_LOG=FILE``, append this process's memory-map count after each test
+    (the measurement behind the cache clearing above; one line per test and worker)."""
+    import os
+
+    path = os.environ.get("SNOWJAX_MAPS_LOG")
+    if not path or not os.path.exists("/proc/self/maps"):
+        return
+    with open("/proc/self/maps") as f:
+        maps = sum(1 for _ in f)
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    with open(path, "a") as f:
+        f.write(f"{worker} {maps} {nodeid}\n")
