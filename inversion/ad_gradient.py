@@ -29,6 +29,7 @@ from snowjax import coarse_grain as cg
 from snowjax.engine import member_params, snapshot
 from snowjax.step import simulator
 
+from .coordinates import to_physical
 from .misfit import SimulatedProfile
 
 __all__ = ["WindowedTangents", "ADEstimate", "window_mean_gradient", "pair_mean_gradient"]
@@ -78,11 +79,6 @@ def pair_mean_gradient(per_member, ok):
     return g, g_std
 
 
-def _physical(u, mu_bounds):
-    lo, hi = mu_bounds
-    return jnp.stack([jnp.exp(u[0]), jnp.exp(u[1]), lo + (hi - lo) * jax.nn.sigmoid(u[2])])
-
-
 class WindowedTangents:
     """The AD estimator for the members of an :class:`inversion.fit.Evaluator`.
 
@@ -109,7 +105,7 @@ class WindowedTangents:
         system, rule, sigma_ref = eng.system, eng.rule, eng.sigma_ref
 
         def window(u, s):
-            th = _physical(u, mu_bounds)
+            th = to_physical(u, mu_bounds)
             p = member_params(base, th[0], th[1], th[2], sigma_ref, cfg.r_mean).astype(dtype)
 
             def frame(s, _):

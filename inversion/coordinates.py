@@ -9,6 +9,8 @@ Example::
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["to_unconstrained", "to_physical", "jacobian_diag"]
@@ -23,11 +25,13 @@ def to_unconstrained(theta, mu_bounds=(0.05, 1.0)):
 
 
 def to_physical(u, mu_bounds=(0.05, 1.0)):
-    """u [..., 3] -> (eta_a, eta_f, mu_g) [..., 3]."""
-    u = np.asarray(u, float)
+    """u [..., 3] -> (eta_a, eta_f, mu_g) [..., 3]; a JAX array stays one (traceable, as the
+    AD estimator needs), anything else becomes a float64 NumPy array."""
+    xp = jnp if isinstance(u, jax.Array) else np
+    u = u if xp is jnp else np.asarray(u, float)
     lo, hi = mu_bounds
-    s = 1.0 / (1.0 + np.exp(-u[..., 2]))
-    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), lo + (hi - lo) * s], -1)
+    s = 1.0 / (1.0 + xp.exp(-u[..., 2]))
+    return xp.stack([xp.exp(u[..., 0]), xp.exp(u[..., 1]), lo + (hi - lo) * s], -1)
 
 
 def jacobian_diag(u, mu_bounds=(0.05, 1.0)):
