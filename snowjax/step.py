@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .barrier import computed
+from .barrier import stored
 from .forces import PairEnd, pair_law
 from .neighbors import displacement_criterion
 from .params import Config, ParameterError
@@ -189,7 +189,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
     bx, by = wrap(lo[0] - hi[0]), lo[1] - hi[1]
 
     def stage(fn, *args):  # each stage of the law computed once, into buffers
-        return computed(fn, token >= 0, *args)
+        return stored(fn(*args), token >= 0)
 
     res = pair_law(bx, by, PairEnd(*lo[2:]), PairEnd(*hi[2:]), nbr < n, state.history, params,
                    config, rule, stage, step=state.step)
@@ -202,7 +202,7 @@ def _table_forces(state: State, nbr, n_rows: int, system: System, params, config
                 jnp.where(first, -res.fy, res.fy),
                 jnp.where(first, res.torque_j, res.torque_i))
 
-    own = computed(shares, token >= 0, res)
+    own = stored(shares(res), token >= 0)
     # the non-owner's share, gathered from the owner's slot (flat index k * R + j)
     flat = table.rev_slot * n_rows + jnp.minimum(table.rev_row, n_rows - 1)
     has = table.rev_row < n

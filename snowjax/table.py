@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .barrier import computed
+from .barrier import stored
 from .params import Config
 from .state import ContactHistory, ErrorCode
 
@@ -200,7 +200,7 @@ def _smallest(cand, keep, k: int, n: int):
     k rounds of a column minimum over the M candidates, faster on CPU than XLA's sort, which
     top_k and argsort lower to (docs/PERFORMANCE.md, "What made the difference").
     """
-    key = computed(lambda c, m: jnp.where(m, c, n), cand[0, 0] >= 0, cand, keep)  # once
+    key = stored(jnp.where(keep, cand, n), cand[0, 0] >= 0)  # computed once, not per round
     prev = jnp.full(key.shape[1:], -1, key.dtype)
     out = []
     for _ in range(k):
