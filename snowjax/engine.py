@@ -303,8 +303,9 @@ class BatchEngine:
 
         def chunk(states, params):
             def body(s, k):
-                s = rebuild(s, need_fn(s) & (s.error == 0))
-                new = step(s, params, k)
+                new = step(rebuild(s, need_fn(s) & (s.error == 0)), params, k)
+                # a failing member stays at its last good state: before this step's rebuild,
+                # whose remap may have dropped the bonds that the failure broke loose
                 s = _select(new.error == 0, new, s)._replace(error=new.error)
                 return s, None
 

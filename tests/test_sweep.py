@@ -118,6 +118,48 @@ def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
     assert abs(obs[0, 3] - obs[1, 3]) > 1.0
 
 
+def test_a_failed_member_stays_exactly_at_its_last_good_step(column):
+    """A member that fails inside a chunk must be frozen at the state of the step before its
+    failure (not at the chunk's start, not after the failing step), and the other members must
+    go on. Two compiled programs (chunks of 37 steps and of 1) round differently (~2e-15 m here,
+    float64), while consecutive steps differ by ~1e-4 m: a tolerance of 1e-12 m tells the steps
+    apart."""
+    engine = BatchEngine(column, BASE)
+    good = engine.params([0.3], [1.0], [0.5])
+    # E = 1.25e8 Pa (10 times the set-up's) fails a few steps in, inside the first block
+    bad = good._replace(youngs_modulus=jnp.asarray([1.25e8], jnp.float64))
+    params = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), good, bad)
+    states = engine.init(2)
+    for _ in range(3):
+        states, _ = engine.run_chunk(states, params, 37)
+    last = int(states.step[1])
+    assert int(states.error[0]) == 0 and int(states.error[1]) != 0
+    assert 0 < last < 111 and int(states.step[0]) == 111
+    assert last % 37 != 0  # inside a chunk: the chunk's start is not the answer
+    # the same two members for exactly `last` steps, in single-step chunks (no block): nothing
+    # fails, and member 1 must equal its frozen state above
+    again = engine.init(2)
+    for _ in range(last):
+        before, (again, _) = again, engine.run_chunk(again, params, 1)
+    assert int(again.error[1]) == 0
+    tol = {"position": 1e-12, "velocity": 1e-9, "angular_velocity": 1e-7}
+    for name, atol in tol.items():
+        np.testing.assert_allclose(np.asarray(getattr(states, name)[1]),
+                                   np.asarray(getattr(again, name)[1]), rtol=0, atol=atol,
+                                   err_msg=name)
+
+    def bonds(st):  # {(i, j): bond state} of member 1 (the tables may differ in size)
+        one = jax.tree_util.tree_map(lambda x: x[1], st)
+        pairs, bond = np.asarray(one.pairs), np.asarray(one.pair_history.bond)
+        return {(int(i), int(j)): float(b) for i, j, b in zip(*pairs, bond, strict=True) if b}
+
+    frozen, ref = bonds(states), bonds(again)
+    assert frozen.keys() == ref.keys() and len(ref) > 10
+    assert max(abs(frozen[k] - ref[k]) for k in ref) < 1e-9
+    # and the step before is clearly another state (the tolerance tells steps apart)
+    assert np.max(np.abs(np.asarray(states.position[1] - before.position[1]))) > 1e-7
+
+
 def test_the_queue_shrinks_its_batch_when_slots_fall_idle_and_results_do_not_change(column):
     """Three members through 2 slots: the third joins when the first two finish (100 steps
     each), and the batch then shrinks to it alone instead of stepping the idle slot. Every
