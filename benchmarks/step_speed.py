@@ -1,6 +1,7 @@
 """Microseconds per step for scenario 1's and scenario 7's full-size systems (one simulation).
 
     python benchmarks/step_speed.py [--dtype float32] [--repeats 5] [--steps 1000] [--no-lammps]
+        [--pin CORE]
 
 Method: pack the paper's column (about 1300 disks + 40 ground disks), start the scenario's flow
 and run a warm-up (compilation plus ``--warmup`` s of flow, so that contacts, rebuilds and bonds
@@ -10,7 +11,10 @@ exercised on every contact. Rebuilds happen inside the timed chunks whenever the
 criterion asks for them; their count is reported. Peak memory is the process's maximum resident
 set size. The peer, LAMMPS on the same system (``../shared/peers/lammps_speed.sh``, 1 and 2 MPI
 ranks), is measured in the same run after snowjax when ``lmp`` is installed (null otherwise).
-The last line printed is one JSON object.
+``--pin CORE`` runs snowjax on that one core (as ``taskset -c CORE``; LAMMPS is not pinned).
+On the 2-core machine of docs/PERFORMANCE.md unpinned figures of the same code flip between two
+levels ~40 % apart, from run to run and chunk to chunk; pinned ones repeat within a few per
+cent, so compare changes pinned. The last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -31,8 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int,
-          skin: float | None = None):
+def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: int,
+                    skin: float | None = None):
+    """(Runner after ``warmup`` s of flow, its column, compile time [s]) of one scenario."""
     from snowjax.params import Config
     from snowjax.rollout import Runner
     from snowjax.rules import make_rule
@@ -61,6 +66,12 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
     compile_s = time.perf_counter() - t0
     while runner.time < warmup:
         runner.run_chunk()
+    return runner, col, compile_s
+
+
+def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int,
+          skin: float | None = None):
+    runner, col, compile_s = prepared_runner(scenario, dtype, steps, warmup, seed, skin)
     times, rebuilds = [], []
     for _ in range(repeats):
         r0 = int(runner.state.rebuilds)
@@ -91,15 +102,18 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
 PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "peers" / "lammps_speed.sh"
 
 
-def lammps(steps: int) -> dict:
-    """LAMMPS's us/step on 1 and 2 ranks from the shared peer script (nulls without ``lmp``)."""
+def lammps(steps: int, cores=None) -> dict:
+    """LAMMPS's us/step on 1 and 2 ranks from the shared peer script (nulls without ``lmp``);
+    ``cores``: the CPU cores it may use (default: this process's)."""
     none = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}
     script = Path(os.environ.get("SNOWJAX_LAMMPS_SPEED", PEER))
     if shutil.which("lmp") is None or not script.exists():
         print("LAMMPS peer not measured: lmp or the peer script is missing "
               "(apt-get install -y lammps openmpi-bin python3-numpy)", file=sys.stderr)
         return none
-    out = subprocess.run(["bash", str(script), str(steps)], capture_output=True, text=True)
+    free = None if cores is None else (lambda: os.sched_setaffinity(0, cores))
+    out = subprocess.run(["bash", str(script), str(steps)], capture_output=True, text=True,
+                         preexec_fn=free)
     lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
     if out.returncode != 0 or not lines:
         print(f"LAMMPS peer failed: {out.stderr[-500:]}", file=sys.stderr)
@@ -118,7 +132,14 @@ def main(argv=None):
     ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
     ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: 0.024)")
     ap.add_argument("--lammps-steps", type=int, default=20000)
+    ap.add_argument("--pin", type=int, default=None, metavar="CORE",
+                    help="run on this one CPU core (before JAX starts its threads)")
     a = ap.parse_args(argv)
+    cores = sorted(os.sched_getaffinity(0))
+    if a.pin is not None:
+        if a.pin not in cores:
+            ap.error(f"--pin {a.pin}: this process may run on cores {cores}")
+        os.sched_setaffinity(0, {a.pin})
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     results = []
@@ -131,7 +152,7 @@ def main(argv=None):
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     peer = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}
     if not a.no_lammps:
-        peer = lammps(a.lammps_steps)
+        peer = lammps(a.lammps_steps, cores)
     first = results[0]
     l1, l2 = peer.get("lammps_1rank_us_per_step"), peer.get("lammps_2rank_us_per_step")
     line = {
@@ -149,6 +170,7 @@ def main(argv=None):
         "speedup_vs_lammps_2core": round(l2 / first["us_per_step"], 3) if l2 else None,
         "lammps_runs": {k: peer[k] for k in ("runs_1rank", "runs_2rank") if k in peer},
         "cpu_devices": len(jax.devices()),
+        "pinned_core": a.pin,
         "scenarios": results,
     }
     print(json.dumps(line))

@@ -63,6 +63,7 @@ class FitSpec:
     curvature_pairs: int = 8
     curvature_step: float = 0.25  # h, in u units
     mu_bounds: tuple = (0.05, 1.0)
+    eta_bounds: tuple = (0.01, 100.0)  # the prior box of eta_a, eta_f (posterior_std)
     height_mode: str = "absolute"
     floor_m_s: float = 0.5  # misfit uncertainty floor (inversion.misfit)
     warm_start: bool = False  # True: continue each slot's flow (steady flows only)
@@ -80,12 +81,19 @@ class FitSpec:
         lo, hi = (float(v) for v in self.mu_bounds)
         if not 0.0 <= lo < hi <= 1.0:
             raise ValueError(f"fit: mu_bounds must satisfy 0 <= lo < hi <= 1, got {self.mu_bounds}")
+        e_lo, e_hi = (float(v) for v in self.eta_bounds)
+        if not (0.0 < e_lo < e_hi < math.inf):
+            raise ValueError(f"fit: eta_bounds must satisfy 0 < lo < hi < inf, got "
+                             f"{self.eta_bounds}")
         for s in starts:
             if len(s) != 3:
                 raise ValueError(f"fit: a start is (eta_a, eta_f, mu_g), got {s}")
             a, f, g = s
             if not (a > 0 and f > 0 and math.isfinite(a) and math.isfinite(f)):
                 raise ValueError(f"fit: eta_a and eta_f must be in (0, inf), got {s}")
+            if not (e_lo <= a <= e_hi and e_lo <= f <= e_hi):
+                raise ValueError(f"fit: start eta_a, eta_f {a}, {f} must lie inside eta_bounds "
+                                 f"({e_lo}, {e_hi})")
             if not lo < g < hi:
                 raise ValueError(f"fit: start mu_g {g} must lie strictly inside mu_bounds "
                                  f"({lo}, {hi})")
@@ -114,6 +122,7 @@ class FitSpec:
         object.__setattr__(self, "free", tuple(p for p in PARAMETERS if p in free))
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "mu_bounds", (lo, hi))
+        object.__setattr__(self, "eta_bounds", (e_lo, e_hi))
 
     @property
     def mask(self) -> np.ndarray:
@@ -613,7 +622,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds[f"{name}_start_spread"] = ((), float(spread[k]))
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
-    partial = partial_uncertainties(ds, lo_hi)
+    partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
     for name, values in partial.items():
         for k, pname in enumerate(PARAMETERS):
             ds[f"{pname}_{name}"] = ((), float(values[k]), {"long_name": PARTIAL_DOC[name]})
@@ -638,6 +647,9 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
                              for k, nm in enumerate(PARAMETERS)) +
         f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
     if np.any(w_f <= 0):
+        log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
+            ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g}"
+                      for k, nm in enumerate(PARAMETERS)))
         log("within the constrained directions only: " + ", ".join(
             f"{nm} +- {partial['constrained_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)) +
             "; the others held at the best values: " + ", ".join(

@@ -9,6 +9,7 @@ Example::
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import xarray as xr
@@ -53,10 +54,23 @@ PARTIAL_DOC = {
     "constrained_std": "uncertainty within the constrained directions only (Fisher pseudo-"
                        "inverse over the modes with eigenvalue > 0); data term only; it says "
                        "nothing about the unconstrained directions, along which it is unbounded",
+    "posterior_std": "uncertainty with the fit's prior box (ln eta uniform on eta_bounds, mu_g "
+                     "uniform on mu_bounds; Gaussian approximation in u): data where they "
+                     "constrain, the box where they do not; at least the start spread; equal "
+                     "to the std where that is finite",
 }
 
 
-def partial_uncertainties(ds: xr.Dataset, mu_bounds=None) -> dict[str, np.ndarray]:
+def prior_variance(mu_bounds, eta_bounds) -> np.ndarray:
+    """[3] variances in u of the prior box: ln eta uniform on ``eta_bounds`` (width^2 / 12);
+    mu_g uniform on ``mu_bounds``, whose image under the logit is the standard logistic
+    distribution (pi^2 / 3, whatever the bounds)."""
+    w = math.log(eta_bounds[1] / eta_bounds[0])
+    return np.array([w * w / 12.0, w * w / 12.0, math.pi ** 2 / 3.0])
+
+
+def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
+                          eta_bounds=None) -> dict[str, np.ndarray]:
     """Finite uncertainties for a fit whose full ``*_std`` may be infinite.
 
     From the Fisher eigen-decomposition F = V diag(w) V^T that :func:`fit` stores
@@ -70,9 +84,20 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None) -> dict[str, np.ndarra
 
     Both are mapped to physical units with the coordinate Jacobian at the best point, as
     ``*_std`` is, and both omit the regression's placement noise and the start spread that
-    ``*_std`` includes. Works on a fit file written before these variables existed."""
+    ``*_std`` includes;
+    - ``posterior_std``: where ``*_std`` is infinite, sqrt of the diagonal of
+      (V diag(max(w, 0)) V^T + Pi)^-1, Pi the inverse variances of the prior box
+      (:func:`prior_variance`), at least the start spread; along an unconstrained direction it
+      is the box's width. Where ``*_std`` is finite, ``*_std`` (it holds the placement noise
+      of the minimum too). Finite for every free parameter.
+
+    Works on a fit file written before these variables existed (eta_bounds then (0.01, 100)).
+    """
+    stored = json.loads(ds.attrs["snowjax_fit"]) if "snowjax_fit" in ds.attrs else {}
     if mu_bounds is None:
-        mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
+        mu_bounds = tuple(stored["mu_bounds"])
+    if eta_bounds is None:
+        eta_bounds = tuple(stored.get("eta_bounds", (0.01, 100.0)))
     w = np.asarray(ds["fisher_eigenvalues"].values, float)
     v = np.asarray(ds["fisher_eigenvectors"].values, float)
     used = np.isfinite(w)
@@ -86,4 +111,16 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None) -> dict[str, np.ndarra
         inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
     cons = np.sqrt(np.einsum("ik,k,ik->i", v, inv_w, v))
     cond = np.where(free, cond, 0.0)
-    return {"conditional_std": cond * jac, "constrained_std": cons * jac}
+    fr = np.flatnonzero(free)
+    precision = (v * np.maximum(w, 0.0)) @ v.T + np.diag(1.0 / prior_variance(mu_bounds,
+                                                                               eta_bounds))
+    post = np.zeros(3)
+    post[fr] = np.sqrt(np.diag(np.linalg.inv(precision[np.ix_(fr, fr)])))
+    spread = np.array([float(ds[f"{name}_start_spread"]) if f"{name}_start_spread" in ds
+                       else np.nan for name in PARAMETERS])
+    # where *_std is finite it already holds the placement noise of the minimum, which the
+    # file does not keep apart (its covariance): it stands
+    full = np.array([float(ds[f"{name}_std"]) if f"{name}_std" in ds else np.inf
+                     for name in PARAMETERS])
+    post = np.where(np.isfinite(full), full, np.where(free, np.fmax(post * jac, spread), 0.0))
+    return {"conditional_std": cond * jac, "constrained_std": cons * jac, "posterior_std": post}

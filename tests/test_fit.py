@@ -140,6 +140,42 @@ def test_partial_uncertainties_match_the_inverse_and_the_diagonal_of_a_known_fis
     np.testing.assert_allclose(got["constrained_std"], got["conditional_std"], rtol=1e-10)
 
 
+def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_not():
+    """The prior box in u: ln eta uniform over (0.01, 100), variance ln(1e4)^2 / 12 = 7.07;
+    mu_g uniform over mu_bounds, the standard logistic in u, variance pi^2 / 3 = 3.29.
+    Posterior precision = Fisher (negative modes dropped) + prior precision."""
+    from inversion.uncertainty import prior_variance
+
+    theta = (0.3, 2.0, 0.4)
+    jac = jacobian_diag(to_unconstrained(np.array(theta)))
+    prior = prior_variance((0.05, 1.0), (0.01, 100.0))
+    np.testing.assert_allclose(prior, [np.log(1e4) ** 2 / 12, np.log(1e4) ** 2 / 12,
+                                       np.pi ** 2 / 3], rtol=1e-12)
+    # the logistic's variance, by sampling the uniform prior of mu_g through the logit
+    mu = np.random.default_rng(0).uniform(0.05, 1.0, 400_000)
+    u = to_unconstrained(np.stack([np.ones_like(mu), np.ones_like(mu), mu], -1))[:, 2]
+    assert abs(np.var(u) / prior[2] - 1.0) < 0.02
+    # mu_g constrained (w = 400 along it), eta_a and eta_f not at all (w = 0, -1)
+    got = partial_uncertainties(_fisher_ds(np.diag([0.0, -1.0, 400.0]), theta))["posterior_std"]
+    np.testing.assert_allclose(got, np.sqrt([prior[0], prior[1], 1.0 / (400.0 + 1.0 / prior[2])])
+                               * jac, rtol=1e-10)
+    # the flat direction mixes ln eta_a and mu_g: mu_g's std then grows toward the box's
+    c, s = np.cos(0.3), np.sin(0.3)
+    r = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # rotates the eta_a-mu_g plane
+    mixed = partial_uncertainties(_fisher_ds(r @ np.diag([0.0, 25.0, 400.0]) @ r.T, theta))
+    full = np.linalg.inv(r @ np.diag([0.0, 25.0, 400.0]) @ r.T + np.diag(1.0 / prior))
+    np.testing.assert_allclose(mixed["posterior_std"], np.sqrt(np.diag(full)) * jac, rtol=1e-10)
+    assert got[2] < mixed["posterior_std"][2] < np.sqrt(prior[2]) * jac[2]
+    # a fixed parameter gets 0
+    got = partial_uncertainties(_fisher_ds(np.array([[16.0]]), theta, free=(2,)))
+    assert got["posterior_std"][0] == 0.0 and got["posterior_std"][1] == 0.0
+    # where the full std is finite (it holds the minimum's placement noise), it stands
+    ds = _fisher_ds(np.diag([0.0, -1.0, 400.0]), theta)
+    ds["mu_g_std"] = ((), 0.3)
+    got = partial_uncertainties(ds)["posterior_std"]
+    assert got[2] == 0.3 and got[0] == pytest.approx(np.sqrt(prior[0]) * jac[0], rel=1e-10)
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(starts=()), "at least one start"),
     (dict(starts=((0.0, 1.0, 0.5),)), "eta_a and eta_f must be in"),
@@ -147,6 +183,8 @@ def test_partial_uncertainties_match_the_inverse_and_the_diagonal_of_a_known_fis
     (dict(smoothing=0.0), "smoothing must be > 0"),
     (dict(pairs=0), "pairs must be >= 1"),
     (dict(mu_bounds=(0.5, 0.2)), "mu_bounds"),
+    (dict(eta_bounds=(1.0, 0.1)), "eta_bounds must satisfy"),
+    (dict(starts=((200.0, 1.0, 0.5),)), "inside eta_bounds"),
     (dict(free=("eta_a", "nu")), "free must be distinct names"),
 ])
 def test_fit_spec_rejects_bad_settings(bad, match):
@@ -193,6 +231,11 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
         est, std = float(ds[name]), float(ds[f"{name}_std"])
         assert float(ds[f"{name}_conditional_std"]) <= std  # the others held: never wider
         assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
+        # the prior-box posterior is finite and, wherever it claims less than the box, true
+        post = float(ds[f"{name}_posterior_std"])
+        print(f"twin {name}: {est:.3g} +- {std:.3g}, posterior +- {post:.3g} (truth {TRUTH[k]})")
+        assert 0.0 < post < math.inf
+        assert abs(est - TRUTH[k]) <= 2.0 * post, f"{name}: {est} +- {post} (posterior)"
     v = ds["fisher_eigenvectors"].values
     best = np.array([float(ds[name]) for name in ("eta_a", "eta_f", "mu_g")])
     bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
