@@ -31,7 +31,12 @@ from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.misfit import SimulatedProfile, dense_layer, make_misfit
 from inversion.profiles import VelocityProfile
-from inversion.uncertainty import PARTIAL_DOC, location_covariance, partial_uncertainties
+from inversion.uncertainty import (
+    ETA_BOUNDS,
+    PARTIAL_DOC,
+    location_covariance,
+    partial_uncertainties,
+)
 from snowjax.plot import plot_fit
 
 __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvature_donor",
@@ -63,7 +68,7 @@ class FitSpec:
     curvature_pairs: int = 8
     curvature_step: float = 0.25  # h, in u units
     mu_bounds: tuple = (0.05, 1.0)
-    eta_bounds: tuple = (0.01, 100.0)  # the prior box of eta_a, eta_f (posterior_std)
+    eta_bounds: tuple = ETA_BOUNDS  # the prior box of eta_a, eta_f (posterior_std)
     height_mode: str = "absolute"
     floor_m_s: float = 0.5  # misfit uncertainty floor (inversion.misfit)
     warm_start: bool = False  # True: continue each slot's flow (steady flows only)

@@ -17,9 +17,12 @@ import xarray as xr
 from inversion.coordinates import jacobian_diag, to_unconstrained
 from inversion.estimators import minimum_location, quadratic_fit
 
-__all__ = ["location_covariance", "partial_uncertainties", "PARTIAL_DOC"]
+__all__ = ["location_covariance", "partial_uncertainties", "prior_variance", "PARTIAL_DOC",
+           "ETA_BOUNDS"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
+ETA_BOUNDS = (0.01, 100.0)
+"""The default prior box of eta_a and eta_f (``FitSpec.eta_bounds``; files written before it)."""
 
 
 def location_covariance(d, loss):
@@ -97,7 +100,7 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     if mu_bounds is None:
         mu_bounds = tuple(stored["mu_bounds"])
     if eta_bounds is None:
-        eta_bounds = tuple(stored.get("eta_bounds", (0.01, 100.0)))
+        eta_bounds = tuple(stored.get("eta_bounds", ETA_BOUNDS))
     w = np.asarray(ds["fisher_eigenvalues"].values, float)
     v = np.asarray(ds["fisher_eigenvectors"].values, float)
     used = np.isfinite(w)
