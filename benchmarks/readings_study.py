@@ -1,0 +1,136 @@
+"""The readings x scenarios study of issue 17: full-size scenarios under each reading of the
+paper's unstated choices, several packing seeds each, as one work queue over pinned workers.
+
+Every task is one ``snowjax reproduce --out OUT/<reading> --only <job> --seeds S --set ...``
+process pinned to one core (``taskset``), so the study resumes where it stopped: a job whose
+``.nc`` is there is skipped. When the queue is empty, each reading's ``table.csv`` is rebuilt
+and ``OUT/readings.md`` / ``readings.csv`` score every reading against the paper
+(:mod:`snowjax.readings`). The last line is one JSON object with the scores.
+
+Usage::
+
+    python benchmarks/readings_study.py --out docs/readings --readings baseline,a,c0 \
+        --scenarios 1,2,3,5,7 --seeds 3 --workers 2
+    python benchmarks/readings_study.py --out docs/readings --summary-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from snowjax.readings import READINGS, score_readings
+
+SNOWJAX = [str(Path(sys.executable).with_name("snowjax"))]
+
+
+def tasks(readings, scenarios, seeds):
+    """(reading, job key) in run order: reading by reading, then seed by seed, so a study cut
+    short holds whole readings and whole seeds."""
+    return [(r, f"scenario_{n}" + ("" if s == 0 else f"_seed{s}"))
+            for r in readings for s in range(seeds) for n in scenarios]
+
+
+def command(out: Path, reading: str, key: str, seeds: int, quick: bool = False) -> list[str]:
+    sets = [a for kv in READINGS[reading] for a in ("--set", kv)]
+    return SNOWJAX + ["reproduce", "--out", str(out / reading), "--only", key,
+                      "--seeds", str(seeds), "--no-progress"] + sets + (
+                          ["--quick"] if quick else [])
+
+
+def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False) -> list[dict]:
+    """Run ``todo`` on ``workers`` threads, each driving processes pinned to its own core."""
+    q: queue.Queue = queue.Queue()
+    for t in todo:
+        q.put(t)
+    done: list[dict] = []
+    lock = threading.Lock()
+    pin = shutil.which("taskset")
+
+    def worker(core: int):
+        while True:
+            try:
+                reading, key = q.get_nowait()
+            except queue.Empty:
+                return
+            (out / reading / "logs").mkdir(parents=True, exist_ok=True)
+            if (out / reading / f"{key}.nc").exists():
+                continue
+            # a seed-0 key selects every seed of its row, so seed 0 runs with --seeds 1
+            cmd = command(out, reading, key, 1 if "_seed" not in key else seeds, quick)
+            if pin:
+                cmd = [pin, "-c", str(core)] + cmd
+            t0 = time.perf_counter()
+            with open(out / reading / "logs" / f"{key}.log", "w") as log:
+                rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+            wall = time.perf_counter() - t0
+            with lock:
+                done.append(dict(reading=reading, job=key, rc=rc, wall_s=round(wall, 1),
+                                 core=core))
+                print(f"{time.strftime('%H:%M:%S')} core {core}: {reading} {key} rc={rc} "
+                      f"{wall:.0f} s ({len(done)} run, {q.qsize()} queued)", flush=True)
+
+    threads = [threading.Thread(target=worker, args=(c,)) for c in range(workers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return done
+
+
+def rebuild_tables(out: Path, readings, seeds: int, quick: bool = False):
+    """Each reading's table.csv over what is on disk (nothing is run: every job is skipped or
+    listed as missing)."""
+    for r in readings:
+        if not (out / r).is_dir():
+            continue
+        keys = sorted(p.stem for p in (out / r).glob("scenario_*.nc"))
+        if not keys:
+            continue
+        cmd = command(out, r, ",".join(keys), seeds, quick)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--readings", default="baseline,a,c0",
+                    help=f"comma-separated, from {sorted(READINGS)}")
+    ap.add_argument("--scenarios", default="1,2,3,4,5,6,7")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--summary-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="the small column (a check of the study)")
+    a = ap.parse_args(argv)
+    readings = [r for r in a.readings.split(",") if r]
+    unknown = sorted(set(readings) - set(READINGS))
+    if unknown:
+        ap.error(f"unknown reading(s) {unknown}; allowed: {sorted(READINGS)}")
+    scenarios = [int(n) for n in a.scenarios.split(",")]
+    if not set(scenarios) <= set(range(1, 8)):
+        ap.error(f"scenarios must be in 1..7, got {scenarios}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    done = [] if a.summary_only else run_queue(a.out, tasks(readings, scenarios, a.seeds),
+                                               a.seeds, a.workers, a.quick)
+    wall = time.perf_counter() - t0
+    if done:
+        with open(a.out / "runs.jsonl", "a") as f:
+            for d in done:
+                f.write(json.dumps(d) + "\n")
+    rebuild_tables(a.out, readings, a.seeds, a.quick)
+    scores = score_readings(a.out, readings)
+    print(json.dumps({"study": "readings", "wall_s": round(wall, 1), "runs": len(done),
+                      "scores": scores}))
+
+
+if __name__ == "__main__":
+    main()

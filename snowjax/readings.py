@@ -1,0 +1,143 @@
+"""The readings of the paper's unstated choices (issue 17) and their score against the paper.
+
+:data:`READINGS` names each reading by the ``snowjax reproduce --set`` arguments that make it.
+:func:`score_row` scores one scenario row of a ``table.csv``; :func:`score_readings` writes
+``readings.csv`` and ``readings.md`` (a readings x scenarios table) from the ``table.csv`` of
+each reading's directory. The score is defined in ``docs/REPRODUCE.md`` ("Readings x
+scenarios"): a scenario *agrees* when its shape matches the paper's and every velocity the
+paper gives (slip, surface) is within :data:`TOLERANCE` of it; a reading's score is the number
+of scenarios that agree, with its shape mismatches and its mean absolute log-ratio beside it.
+
+Example::
+
+    score_row({"shape_match": "yes", "slip_velocity_paper": "7",
+               "slip_velocity_snowjax": "6.9", "surface_velocity_paper": "33",
+               "surface_velocity_snowjax": "34.1"})["agrees"]   # True
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+__all__ = ["READINGS", "TOLERANCE", "score_row", "score_readings"]
+
+READINGS: dict[str, tuple[str, ...]] = {
+    "baseline": (),
+    "a": ("bond_formation=after-breakage",),
+    "a10": ("formation_interval=10",),
+    "c0": ("bond_moment_factor=0",),
+    "c05": ("bond_moment_factor=0.5",),
+    "d": ("params.stiffness_ratio=2",),
+    "e": ("time_step=pfc-auto",),
+    "f": ("bonded_dashpot=linear+bond",),
+}
+"""Reading name -> ``--set`` arguments: (a) bonds never re-form in the step they broke, (a10)
+formation checked every 10 steps, (c0)/(c05) moment contribution factor 0 / 0.5, (d) ks/kn =
+0.5 (kn/ks = 2), (e) PFC's automatic time step, (f) the dashpot of bonded contacts from linear
+plus bond stiffness. Reading (b), the measured <sigma>, needs :mod:`snowjax.sigma_loop`."""
+
+TOLERANCE = 0.25
+"""Largest relative difference from the paper's velocity that counts as agreement [-]."""
+
+QUANTITIES = ("slip_velocity", "surface_velocity")
+
+
+def _num(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def score_row(row: dict) -> dict:
+    """Score one scenario row (a ``table.csv`` row as strings or numbers).
+
+    Returns ``agrees`` (bool), ``shape_mismatch`` (bool), ``log_error`` (the mean of
+    |ln(snowjax / paper)| over the velocities the paper gives, nan if none) and, per velocity,
+    ``<q>_within_spread`` (|snowjax - paper| <= 2 seed spreads; False without a spread).
+    """
+    shape_mismatch = str(row.get("shape_match", "")) == "no"
+    errors, close, within = [], True, {}
+    for q in QUANTITIES:
+        paper, ours = _num(row.get(f"{q}_paper")), _num(row.get(f"{q}_snowjax"))
+        if not (math.isfinite(paper) and paper > 0):
+            continue
+        if not (math.isfinite(ours) and ours > 0):
+            close = False
+            errors.append(math.inf)
+            within[f"{q}_within_spread"] = False
+            continue
+        errors.append(abs(math.log(ours / paper)))
+        close &= abs(ours - paper) <= TOLERANCE * paper
+        spread = _num(row.get(f"{q}_snowjax_spread"))
+        within[f"{q}_within_spread"] = bool(math.isfinite(spread)
+                                            and abs(ours - paper) <= 2.0 * spread)
+    log_error = sum(errors) / len(errors) if errors else math.nan
+    return dict(agrees=bool(errors) and close and not shape_mismatch,
+                shape_mismatch=shape_mismatch, log_error=log_error, **within)
+
+
+def _read(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return [r for r in csv.DictReader(f) if r["row"].startswith("scenario_")]
+
+
+def _cell(r: dict) -> str:
+    def v(q):
+        m, s = _num(r.get(f"{q}_snowjax")), _num(r.get(f"{q}_snowjax_spread"))
+        if not math.isfinite(m):
+            return "-"
+        return f"{m:.3g}" + (f" +- {s:.2g}" if math.isfinite(s) else "")
+    n = r.get("n_seeds", "")
+    return f"{v('slip_velocity')} / {v('surface_velocity')}, {r.get('shape_snowjax') or '-'}" + (
+        f" ({n} seeds)" if n not in ("", "1") else "")
+
+
+def score_readings(out: Path, readings) -> dict:
+    """``out/readings.csv`` and ``out/readings.md`` from ``out/<reading>/table.csv``; returns
+    {reading: {"agree": n, "shape_mismatches": n, "log_error": x, "scenarios": n}} for the
+    readings that have a table."""
+    out = Path(out)
+    rows, scores, tables = [], {}, {}
+    for name in readings:
+        path = out / name / "table.csv"
+        if not path.exists():
+            continue
+        table = [r for r in _read(path) if r.get("n_seeds") not in ("", "0")]
+        tables[name] = {r["row"]: r for r in table}
+        scored = [(r, score_row(r)) for r in table]
+        for r, s in scored:
+            rows.append(dict(reading=name, row=r["row"], n_seeds=r.get("n_seeds", ""),
+                             **{k: r.get(k, "") for k in (
+                                 "slip_velocity_paper", "slip_velocity_snowjax",
+                                 "slip_velocity_snowjax_spread", "surface_velocity_paper",
+                                 "surface_velocity_snowjax", "surface_velocity_snowjax_spread",
+                                 "shape_paper", "shape_snowjax", "shapes_snowjax",
+                                 "bond_fraction_snowjax")}, **s))
+        errs = [s["log_error"] for _, s in scored if math.isfinite(s["log_error"])]
+        scores[name] = dict(agree=sum(s["agrees"] for _, s in scored),
+                            shape_mismatches=sum(s["shape_mismatch"] for _, s in scored),
+                            log_error=round(sum(errs) / len(errs), 3) if errs else None,
+                            scenarios=len(scored))
+    if rows:
+        with open(out / "readings.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    keys = sorted({k for t in tables.values() for k in t}, key=lambda k: int(k.split("_")[1]))
+    lines = ["| reading | " + " | ".join(keys) + " | agree | shape mismatches | mean abs log "
+             "error |", "|---" * (len(keys) + 4) + "|"]
+    for name, t in tables.items():
+        sc = scores[name]
+        cells = [_cell(t[k]) if k in t else "" for k in keys]
+        lines.append(f"| {name} ({', '.join(READINGS[name]) or 'defaults'}) | "
+                     + " | ".join(cells)
+                     + f" | {sc['agree']}/{sc['scenarios']} | {sc['shape_mismatches']} | "
+                     f"{sc['log_error']} |")
+    (out / "readings.md").write_text(
+        "Each cell: slip / surface velocity (m/s, mean +- std over the seeds), the most "
+        f"frequent shape. A scenario agrees when its shape matches and each velocity is within "
+        f"{TOLERANCE:.0%} of the paper's.\n\n" + "\n".join(lines) + "\n")
+    return scores

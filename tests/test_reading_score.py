@@ -1,0 +1,73 @@
+"""The readings x scenarios score (snowjax.readings): agreement, shape mismatches, the seed
+spread test, and every named reading is a valid ``--set`` list."""
+
+import csv
+import math
+
+import pytest
+
+from snowjax.catalogue import FULL, with_reading
+from snowjax.cli import _settings
+from snowjax.readings import READINGS, TOLERANCE, score_readings, score_row
+
+
+def _row(slip, surface, shape_match="yes", spread=("", ""), paper=(7.0, 33.0)):
+    return {"row": "scenario_1", "shape_match": shape_match, "n_seeds": "3",
+            "slip_velocity_paper": paper[0], "slip_velocity_snowjax": slip,
+            "slip_velocity_snowjax_spread": spread[0],
+            "surface_velocity_paper": paper[1], "surface_velocity_snowjax": surface,
+            "surface_velocity_snowjax_spread": spread[1],
+            "shape_paper": "Bagnold", "shape_snowjax": "Bagnold"}
+
+
+def test_a_scenario_agrees_only_with_its_shape_and_both_velocities_within_tolerance():
+    assert score_row(_row(6.91, 34.1))["agrees"]
+    edge = 7.0 * (1 + TOLERANCE)
+    assert score_row(_row(edge * 0.999, 33.0))["agrees"]
+    assert not score_row(_row(edge * 1.001, 33.0))["agrees"]
+    assert not score_row(_row(7.0, 33.0 * (1 - TOLERANCE) * 0.99))["agrees"]
+    s = score_row(_row(7.0, 33.0, shape_match="no"))
+    assert s["shape_mismatch"] and not s["agrees"]
+
+
+def test_the_log_error_is_the_mean_absolute_log_ratio():
+    s = score_row(_row(14.0, 33.0 / 2.0))
+    assert s["log_error"] == pytest.approx(math.log(2.0))
+    assert score_row(_row(0.0, 33.0))["log_error"] == math.inf  # a stopped flow is not close
+
+
+def test_a_row_without_paper_velocities_never_agrees():
+    s = score_row(_row(7.0, 33.0, paper=("", "")))
+    assert not s["agrees"] and math.isnan(s["log_error"])
+
+
+def test_within_spread_means_within_two_seed_standard_deviations():
+    s = score_row(_row(9.0, 33.5, spread=(1.01, "")))  # slip 2 off with std 1.01
+    assert s["slip_velocity_within_spread"]
+    assert not s["surface_velocity_within_spread"]  # no spread: never "within"
+    assert not score_row(_row(9.0, 33.0, spread=(0.99, 1.0)))["slip_velocity_within_spread"]
+
+
+@pytest.mark.parametrize("name", sorted(READINGS))
+def test_every_named_reading_is_a_valid_setting(name):
+    cfg, par = _settings(list(READINGS[name]))
+    mode = with_reading(FULL, cfg, par)
+    assert (mode == FULL) == (name == "baseline")
+
+
+def test_score_readings_writes_a_readings_table(tmp_path):
+    cols = list(_row(1, 1))
+    for name, rows in {"baseline": [_row(6.9, 34.0), _row(7.0, 50.0) | {"row": "scenario_2"}],
+                       "c0": [_row(1.0, 2.0, shape_match="no")]}.items():
+        (tmp_path / name).mkdir()
+        with open(tmp_path / name / "table.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+    scores = score_readings(tmp_path, ["baseline", "c0", "a"])  # "a" has no table: left out
+    assert scores["baseline"]["agree"] == 1 and scores["baseline"]["scenarios"] == 2
+    assert scores["c0"] == dict(agree=0, shape_mismatches=1, scenarios=1,
+                                log_error=round((math.log(7.0) + math.log(16.5)) / 2, 3))
+    assert "a" not in scores
+    md = (tmp_path / "readings.md").read_text()
+    assert "| baseline (defaults) |" in md and "| c0 (bond_moment_factor=0) |" in md
