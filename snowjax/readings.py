@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from pathlib import Path
+
+import numpy as np
 
 __all__ = ["READINGS", "TOLERANCE", "score_row", "score_readings"]
 
@@ -95,6 +98,24 @@ def _cell(r: dict) -> str:
         f" ({n} seeds)" if n not in ("", "1") else "")
 
 
+def _bond_means(directory: Path, row: str) -> dict:
+    """:func:`snowjax.bond_load.bond_load` averaged over the seeds' files of ``row``."""
+    import xarray as xr
+
+    from .bond_load import bond_load
+
+    stats = []
+    for path in sorted(directory.glob(f"{row}.nc")) + sorted(directory.glob(f"{row}_seed*.nc")):
+        with xr.open_dataset(path) as ds:
+            if "final_bond" in ds:
+                stats.append(bond_load(ds))
+    keys = ("loaded_fraction", "p99_stress_ratio", "bending_share_high")
+    with warnings.catch_warnings():  # a row without bonds in any seed: nan, said as nan
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return {f"bonds_{k}": (float(np.nanmean([s[k] for s in stats])) if stats else math.nan)
+                for k in keys}
+
+
 def score_readings(out: Path, readings) -> dict:
     """``out/readings.csv`` and ``out/readings.md`` from ``out/<reading>/table.csv``; returns
     {reading: {"agree": n, "shape_mismatches": n, "log_error": x, "scenarios": n}} for the
@@ -115,7 +136,8 @@ def score_readings(out: Path, readings) -> dict:
                                  "slip_velocity_snowjax_spread", "surface_velocity_paper",
                                  "surface_velocity_snowjax", "surface_velocity_snowjax_spread",
                                  "shape_paper", "shape_snowjax", "shapes_snowjax",
-                                 "bond_fraction_snowjax")}, **s))
+                                 "bond_fraction_snowjax")}, **s,
+                             **_bond_means(out / name, r["row"])))
         errs = [s["log_error"] for _, s in scored if math.isfinite(s["log_error"])]
         scores[name] = dict(agree=sum(s["agrees"] for _, s in scored),
                             shape_mismatches=sum(s["shape_mismatch"] for _, s in scored),

@@ -71,3 +71,36 @@ def test_score_readings_writes_a_readings_table(tmp_path):
     assert "a" not in scores
     md = (tmp_path / "readings.md").read_text()
     assert "| baseline (defaults) |" in md and "| c0 (bond_moment_factor=0) |" in md
+
+
+def _bonds_dataset(fb_n, m_b, bonded, factor=1.0):
+    import numpy as np
+    import xarray as xr
+
+    k = len(fb_n)
+    pairs = np.array([[0] * k + [4], [1] * k + [4]])  # the last slot is empty (index N)
+    pad = lambda a: np.append(np.asarray(a, float), 0.0)  # noqa: E731
+    return xr.Dataset(
+        dict(final_pairs=(("side", "pair_slot"), pairs),
+             final_bond=("pair_slot", pad(bonded)), final_bond_normal=("pair_slot", pad(fb_n)),
+             final_bond_moment=("pair_slot", pad(m_b)),
+             final_radius=("particle", np.array([0.04, 0.05, 0.04, 0.04]))),
+        attrs=dict(param_bond_strength=1.0e4, config_bond_moment_factor=factor))
+
+
+def test_bond_load_reads_tension_and_bending_from_the_final_state():
+    from snowjax.bond_load import bond_load
+
+    r = 0.04  # R_b = min(0.04, 0.05); A_b = 2 R_b, I_b = 2/3 R_b^3
+    tension = -0.8e4 * 2 * r  # Fb_n < 0: tension of 0.8 sigma_b
+    moment = 0.3e4 * (2.0 / 3.0) * r**3 / r  # bending stress 0.3 sigma_b
+    ds = _bonds_dataset([tension, 0.0, 0.0, 5.0], [moment, 0.0, moment, 0.0], [1, 1, 1, 0])
+    out = bond_load(ds)
+    assert out["n_bonds"] == 3  # the unbonded slot and the empty slot are not bonds
+    assert out["loaded_fraction"] == pytest.approx(2 / 3)
+    assert out["median_stress_ratio"] == pytest.approx(0.3)
+    assert out["high_fraction"] == pytest.approx(1 / 3)  # only the first reaches 0.5
+    assert out["bending_share_high"] == pytest.approx(0.3 / 1.1)
+    no_bending = bond_load(_bonds_dataset([tension], [moment], [1], factor=0.0))
+    assert no_bending["median_stress_ratio"] == pytest.approx(0.8)
+    assert math.isnan(bond_load(_bonds_dataset([1.0], [0.0], [0]))["median_stress_ratio"])
