@@ -28,6 +28,7 @@ import optax
 import xarray as xr
 
 from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
+from inversion.directions import constrained_directions
 from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.misfit import SimulatedProfile, dense_layer, make_misfit
 from inversion.profiles import VelocityProfile
@@ -585,6 +586,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         u_best[fr] += d_star
     h = np.zeros((3, 3))
     h[np.ix_(fr, fr)] = h_free
+    placement = np.zeros((3, 3))
+    placement[np.ix_(fr, fr)] = cov_loc
     w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
     with np.errstate(divide="ignore"):
         inv_w = np.where(w_f > 0, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
@@ -615,6 +618,9 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
                                          "batch at u* + d (member 0: u*), then the optimiser's "
                                          "members within R"}),
         "curvature_offset": (("curvature_member", "parameter"), d),
+        "placement_covariance": (("parameter", "parameter_"), placement, {
+            "long_name": "covariance in u of the fitted quadratic's minimum (the regression's "
+                         "placement; inf where the bowl is not positive definite)"}),
     })
     ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
     for k, name in enumerate(PARAMETERS):
@@ -651,6 +657,10 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
                              for k, nm in enumerate(PARAMETERS)) +
         f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
+    directions = constrained_directions(ds)
+    ds.attrs["constrained_directions"] = "; ".join(d.words() for d in directions)
+    log("what the data fix (u = ln eta_a, ln eta_f, logit mu_g): "
+        + ("; ".join(d.words() for d in directions) or "nothing"))
     if np.any(w_f <= 0):
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
             ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g}"

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from inversion.directions import constrained_directions
 from inversion.fit import (
     Evaluator,
     FitSpec,
@@ -140,6 +141,29 @@ def test_partial_uncertainties_match_the_inverse_and_the_diagonal_of_a_known_fis
     np.testing.assert_allclose(got["constrained_std"], got["conditional_std"], rtol=1e-10)
 
 
+def test_constrained_directions_are_the_positive_fisher_modes_with_their_stds():
+    from inversion.directions import constrained_directions
+
+    theta = (2.0, 0.5, 0.4)
+    u = to_unconstrained(np.array(theta))
+    # one constrained mode, ln eta_a + ln eta_f (w = 400 on (1, 1, 0)/sqrt 2), one flat
+    c = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    e = np.array([1.0, -1.0, 0.0]) / math.sqrt(2.0)
+    ds = _fisher_ds(400.0 * np.outer(c, c) + 0.0 * np.outer(e, e), theta)
+    (d,) = constrained_directions(ds)  # the two zero modes are not claimed
+    np.testing.assert_allclose(d.coefficients, c, atol=1e-12)
+    assert d.value == pytest.approx(c @ u) and d.std == pytest.approx(0.05)
+    assert d.words() == f"0.71 ln eta_a + 0.71 ln eta_f = {c @ u:.3g} +- 0.05"
+    assert d.covers(u + 0.099 * c) and not d.covers(u + 0.101 * c)
+    assert d.covers(u + 10.0 * e)  # an unconstrained move is not seen
+    # the regression's placement adds in quadrature; the starts' spread is a floor
+    ds["placement_covariance"] = (("parameter", "parameter_"), 0.03**2 * np.eye(3))
+    assert constrained_directions(ds)[0].std == pytest.approx(math.hypot(0.05, 0.03))
+    ds["u"] = (("iteration", "start", "parameter"), np.stack([u - 0.2 * c, u + 0.2 * c])[None])
+    ds.attrs["completed_iterations"] = 1
+    assert constrained_directions(ds)[0].std == pytest.approx(0.4 / math.sqrt(2.0))
+
+
 def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_not():
     """The prior box in u: ln eta uniform over (0.01, 100), variance ln(1e4)^2 / 12 = 7.07;
     mu_g uniform over mu_bounds, the standard logistic in u, variance pi^2 / 3 = 3.29.
@@ -245,6 +269,14 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     for m in constrained:
         proj, sd = float(v[:, m] @ du), 1.0 / math.sqrt(w[m])
         assert abs(proj) <= 3.0 * sd, f"mode {m}: truth at {proj:.3g} from the best, std {sd:.3g}"
+    # what the fit reports as fixed (data, placement and start spread) covers the truth at 2
+    directions = constrained_directions(ds)
+    assert len(directions) == constrained.size
+    u_truth = to_unconstrained(np.array(TRUTH), bounds)
+    for d in directions:
+        print(f"twin direction: {d.words()} (truth {d.coefficients @ u_truth:.3g})")
+        assert d.covers(u_truth), d.words()
+    assert ds.attrs["constrained_directions"] == "; ".join(d.words() for d in directions)
     # every start improved on where it began (its best iterate; the last one need not be:
     # the misfit of a chaotic flow is noisy, and start 0's last step went from 0.54 to 14)
     n = int(ds.attrs["completed_iterations"])
