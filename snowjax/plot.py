@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = ["plot_result", "plot_particles", "save_figure", "plot_scenario_job", "plot_fig7",
-           "plot_fig10", "plot_fit"]
+           "plot_fig10", "plot_fit", "plot_identifiability"]
 
 
 def save_figure(fig, path, dpi: int = 110, tight: bool = False) -> Path:
@@ -256,4 +256,30 @@ def plot_fit(ds, path) -> Path:
                  f"{ds.attrs.get('profile_method', '')}", fontsize=9)
     from snowjax.plot import save_figure
 
+    return save_figure(fig, path, dpi=120, tight=True)
+
+
+def plot_identifiability(ds, path) -> Path:
+    """PNG of the chi2 slices of ``benchmarks/identifiability.py``: log10 chi2 over
+    (ln eta_a, ln eta_f) and (ln eta_f, logit mu_g), the centre marked, failed members crossed."""
+    names = (("ln eta_a", "ln eta_f"), ("ln eta_f", "logit mu_g"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for k, ax in enumerate(axes):
+        x, y = ds[f"slice{k}_x"].values, ds[f"slice{k}_y"].values
+        c = np.log10(ds[f"slice{k}_chi2"].values)
+        im = ax.pcolormesh(x, y, c.T, shading="nearest", cmap="viridis")
+        if np.isfinite(c).sum() >= 4:
+            ax.contour(x, y, c.T, colors="w", linewidths=0.6)
+        bad = ds[f"slice{k}_error"].values != 0
+        xx, yy = np.meshgrid(x, y, indexing="ij")
+        ax.plot(xx[bad], yy[bad], "rx")
+        ax.plot(x[len(x) // 2], y[len(y) // 2], "r*", ms=12, label="centre")
+        ax.set_xlabel(names[k][0])
+        ax.set_ylabel(names[k][1])
+        fig.colorbar(im, ax=ax, label="log10 chi2")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"chi2 slices around ({ds.attrs['centre_eta_a']:.3g}, "
+                 f"{ds.attrs['centre_eta_f']:.3g}, {ds.attrs['centre_mu_g']:.3g}); profile "
+                 f"{ds.attrs['profile']}" + (" (quick column)" if ds.attrs["quick"] else ""),
+                 fontsize=9)
     return save_figure(fig, path, dpi=120, tight=True)
