@@ -41,13 +41,26 @@ from inversion.uncertainty import (
 from snowjax.plot import plot_fit
 
 __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvature_donor",
-           "PARAMETERS",
+           "PARAMETERS", "misfit_warning",
            # re-exported from their own modules, for existing imports
            "to_unconstrained", "to_physical", "jacobian_diag", "antithetic_gradient",
            "quadratic_hessian", "location_covariance", "partial_uncertainties", "plot_fit"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
 GRADIENTS = ("smooth", "ad")
+POOR_CHI2 = 4.0
+"""chi2 (mean squared normalised residual) above which the best fit is reported as not
+matching the data: the residuals average 2 of the data's sigma."""
+
+
+def misfit_warning(chi2: float) -> str | None:
+    """The log's warning for a best fit whose chi2 says the model misses the data, else None."""
+    if np.isfinite(chi2) and chi2 <= POOR_CHI2:
+        return None
+    return (f"warning: chi2 = {chi2:.3g} at the best fit (> {POOR_CHI2:g}): the simulated "
+            "profile does not match the data within their errors, so the values above are not a "
+            "fit of this profile (the quick column cannot form the tail's slow flow: "
+            "docs/INVERSION.md, 'Identifiability')")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -657,6 +670,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
                              for k, nm in enumerate(PARAMETERS)) +
         f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
+    if (warning := misfit_warning(float(losses[0]))) is not None:
+        log(warning)
     directions = constrained_directions(ds)
     ds.attrs["constrained_directions"] = "; ".join(d.words() for d in directions)
     log("what the data fix (u = ln eta_a, ln eta_f, logit mu_g): "

@@ -623,3 +623,11 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
     assert fitted.attrs["profile_truth_mu_g"] == "0.5"
     assert int(fitted.attrs["completed_iterations"]) == 1
     assert load_profile(truth).height.size == prof.height.size  # the loader takes the same path
+
+
+def test_a_best_fit_that_misses_the_data_is_said_to_miss_it():
+    from inversion.fit import POOR_CHI2, misfit_warning
+
+    assert misfit_warning(0.19) is None and misfit_warning(POOR_CHI2) is None
+    assert "does not match the data" in misfit_warning(298.0)
+    assert misfit_warning(float("nan")) is not None  # no chi2 at all is not a match either
