@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["READINGS", "TOLERANCE", "score_row", "score_readings"]
+__all__ = ["READINGS", "TOLERANCE", "score_row", "score_readings", "verdicts"]
 
 READINGS: dict[str, tuple[str, ...]] = {
     "baseline": (),
@@ -158,8 +158,41 @@ def score_readings(out: Path, readings) -> dict:
                      + " | ".join(cells)
                      + f" | {sc['agree']}/{sc['scenarios']} | {sc['shape_mismatches']} | "
                      f"{sc['log_error']} |")
+    base = tables.get("baseline", {})
+    for name, t in tables.items():
+        if name != "baseline" and base:
+            same = [base[k] for k in t if k in base]
+            scores[name]["baseline_agree_same_rows"] = sum(score_row(r)["agrees"] for r in same)
+    found = verdicts(tables)
+    lines += ["", "Verdict per scenario (`snowjax.readings.verdicts`):", ""]
+    lines += [f"- {k}: {v}" for k, v in found.items()]
     (out / "readings.md").write_text(
         "Each cell: slip / surface velocity (m/s, mean +- std over the seeds), the most "
         f"frequent shape. A scenario agrees when its shape matches and each velocity is within "
         f"{TOLERANCE:.0%} of the paper's.\n\n" + "\n".join(lines) + "\n")
     return scores
+
+
+def verdicts(tables: dict[str, dict[str, dict]]) -> dict[str, str]:
+    """Per scenario row of ``tables["baseline"]`` ({reading: {row: table row}}), the first of:
+    "agrees under the defaults"; "reproduced under reading X" (X's row agrees); "within the
+    seed spread" (the defaults' slip and surface velocities are within 2 seed stds of the
+    paper's); "unexplained by any reading tried (...)"."""
+    base = tables.get("baseline", {})
+    out = {}
+    for key, row in base.items():
+        s = score_row(row)
+        if s["agrees"]:
+            out[key] = "agrees under the defaults"
+            continue
+        fixed = [n for n, t in tables.items() if n != "baseline" and key in t
+                 and score_row(t[key])["agrees"]]
+        tried = [n for n, t in tables.items() if n != "baseline" and key in t]
+        spread = [s.get(f"{q}_within_spread") for q in QUANTITIES if f"{q}_within_spread" in s]
+        if fixed:
+            out[key] = "reproduced under reading " + ", ".join(fixed)
+        elif spread and all(spread):
+            out[key] = "within the seed spread"
+        else:
+            out[key] = "unexplained by any reading tried (" + (", ".join(tried) or "none") + ")"
+    return out

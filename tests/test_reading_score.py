@@ -67,6 +67,7 @@ def test_score_readings_writes_a_readings_table(tmp_path):
     scores = score_readings(tmp_path, ["baseline", "c0", "a"])  # "a" has no table: left out
     assert scores["baseline"]["agree"] == 1 and scores["baseline"]["scenarios"] == 2
     assert scores["c0"] == dict(agree=0, shape_mismatches=1, scenarios=1,
+                                baseline_agree_same_rows=1,
                                 log_error=round((math.log(7.0) + math.log(16.5)) / 2, 3))
     assert "a" not in scores
     md = (tmp_path / "readings.md").read_text()
@@ -104,3 +105,21 @@ def test_bond_load_reads_tension_and_bending_from_the_final_state():
     no_bending = bond_load(_bonds_dataset([tension], [moment], [1], factor=0.0))
     assert no_bending["median_stress_ratio"] == pytest.approx(0.8)
     assert math.isnan(bond_load(_bonds_dataset([1.0], [0.0], [0]))["median_stress_ratio"])
+
+
+def test_each_scenario_gets_one_verdict_in_order_of_strength():
+    from snowjax.readings import verdicts
+
+    tables = {
+        "baseline": {"scenario_1": _row(6.9, 34.0),                       # agrees
+                     "scenario_2": _row(12.0, 33.0) | {"row": "scenario_2"},  # fixed by c0
+                     "scenario_3": _row(9.0, 40.0, spread=(1.5, 4.0)),    # within 2 std
+                     "scenario_7": _row(20.0, 60.0, spread=(1.0, 1.0))},  # nothing helps
+        "c0": {"scenario_2": _row(7.2, 31.0), "scenario_7": _row(19.0, 61.0)},
+        "a": {"scenario_7": _row(18.0, 58.0)},
+    }
+    got = verdicts(tables)
+    assert got == {"scenario_1": "agrees under the defaults",
+                   "scenario_2": "reproduced under reading c0",
+                   "scenario_3": "within the seed spread",
+                   "scenario_7": "unexplained by any reading tried (c0, a)"}
