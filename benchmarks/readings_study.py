@@ -87,16 +87,32 @@ def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False) ->
 
 
 def rebuild_tables(out: Path, readings, seeds: int, quick: bool = False):
-    """Each reading's table.csv over what is on disk (nothing is run: every job is skipped or
-    listed as missing)."""
+    """Each reading's table.csv / table.md / table_seeds.csv from the files on disk; nothing is
+    run (a missing seed is a "not run" row, counted in the row's status)."""
+    from snowjax.catalogue import FULL, QUICK, jobs, with_reading
+    from snowjax.cli import _settings
+    from snowjax.io import read_dataset
+    from snowjax.repro_table import failed_row, seed_rows, table_row, write_table
+    from snowjax.reproduce import job_done
+
     for r in readings:
-        if not (out / r).is_dir():
-            continue
         keys = sorted(p.stem for p in (out / r).glob("scenario_*.nc"))
         if not keys:
             continue
-        cmd = command(out, r, ",".join(keys), seeds, quick)
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        # every seed on disk, also those of an earlier invocation with more seeds
+        found = max(int(k.rsplit("_seed", 1)[1]) + 1 if "_seed" in k else 1 for k in keys)
+        mode = with_reading(QUICK if quick else FULL, *_settings(list(READINGS[r])))
+        todo = jobs(mode, max(seeds, found))
+        runs, sim_wall = [], 0.0
+        for job in todo:
+            path = out / r / f"{job.key}.nc"
+            if job_done(path, job):
+                ds = read_dataset(path)
+                sim_wall += float(ds.attrs.get("wall_time_s", 0.0))
+                runs.append(table_row(job, ds, mode))
+            else:
+                runs.append(failed_row(job, None, mode))
+        write_table(seed_rows(runs, todo), out / r, mode, 0.0, sim_wall, runs=runs)
 
 
 def main(argv=None):

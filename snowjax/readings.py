@@ -118,8 +118,9 @@ def _bond_means(directory: Path, row: str) -> dict:
 
 def score_readings(out: Path, readings) -> dict:
     """``out/readings.csv`` and ``out/readings.md`` from ``out/<reading>/table.csv``; returns
-    {reading: {"agree": n, "shape_mismatches": n, "log_error": x, "scenarios": n}} for the
-    readings that have a table."""
+    {reading: {"agree": n, "shape_mismatches": n, "log_error": x, "scenarios": n,
+    "not_moving": n}} for the readings that have a table; ``log_error`` averages the rows whose
+    velocities are positive, ``not_moving`` counts the others."""
     out = Path(out)
     rows, scores, tables = [], {}, {}
     for name in readings:
@@ -142,7 +143,9 @@ def score_readings(out: Path, readings) -> dict:
         scores[name] = dict(agree=sum(s["agrees"] for _, s in scored),
                             shape_mismatches=sum(s["shape_mismatch"] for _, s in scored),
                             log_error=round(sum(errs) / len(errs), 3) if errs else None,
-                            scenarios=len(scored))
+                            scenarios=len(scored),
+                            # a velocity <= 0 where the paper's moves: outside the log mean
+                            not_moving=sum(s["log_error"] == math.inf for _, s in scored))
     if rows:
         with open(out / "readings.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -157,7 +160,9 @@ def score_readings(out: Path, readings) -> dict:
         lines.append(f"| {name} ({', '.join(READINGS[name]) or 'defaults'}) | "
                      + " | ".join(cells)
                      + f" | {sc['agree']}/{sc['scenarios']} | {sc['shape_mismatches']} | "
-                     f"{sc['log_error']} |")
+                     f"{sc['log_error']}" + (f" ({sc['not_moving']} stopped where the paper "
+                                             "moves, left out)" if sc["not_moving"] else "")
+                     + " |")
     base = tables.get("baseline", {})
     for name, t in tables.items():
         if name != "baseline" and base:

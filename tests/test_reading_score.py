@@ -66,7 +66,7 @@ def test_score_readings_writes_a_readings_table(tmp_path):
             w.writerows(rows)
     scores = score_readings(tmp_path, ["baseline", "c0", "a"])  # "a" has no table: left out
     assert scores["baseline"]["agree"] == 1 and scores["baseline"]["scenarios"] == 2
-    assert scores["c0"] == dict(agree=0, shape_mismatches=1, scenarios=1,
+    assert scores["c0"] == dict(agree=0, shape_mismatches=1, scenarios=1, not_moving=0,
                                 baseline_agree_same_rows=1,
                                 log_error=round((math.log(7.0) + math.log(16.5)) / 2, 3))
     assert "a" not in scores
