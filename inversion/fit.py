@@ -672,10 +672,9 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
     if (warning := misfit_warning(float(losses[0]))) is not None:
         log(warning)
-    directions = constrained_directions(ds)
-    ds.attrs["constrained_directions"] = "; ".join(d.words() for d in directions)
-    log("what the data fix (u = ln eta_a, ln eta_f, logit mu_g): "
-        + ("; ".join(d.words() for d in directions) or "nothing"))
+    fixed = "; ".join(d.words() for d in constrained_directions(ds))
+    ds.attrs["constrained_directions"] = fixed
+    log(f"what the data fix (u = ln eta_a, ln eta_f, logit mu_g): {fixed or 'nothing'}")
     if np.any(w_f <= 0):
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
             ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g}"
