@@ -36,7 +36,7 @@ import numpy as np
 
 
 def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: int,
-                    skin: float | None = None):
+                    skin: float | None = None, kernel: str = "auto"):
     """(Runner after ``warmup`` s of flow, its column, compile time [s]) of one scenario."""
     from snowjax.params import Config
     from snowjax.rollout import Runner
@@ -47,7 +47,8 @@ def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: 
     from snowjax.step import simulator
 
     sc = get_scenario(scenario)
-    cfg = Config(dtype=dtype) if skin is None else Config(dtype=dtype, skin=skin)
+    cfg = Config(dtype=dtype, step_kernel=kernel)
+    cfg = cfg if skin is None else cfg.replace(skin=skin)
     start = sc.start._replace(bonded=True) if scenario == 7 else sc.start
     spec = RunSpec(eta_a=sc.eta_a, eta_f=sc.eta_f, ground_friction=sc.ground_friction,
                    start=start, config=cfg)
@@ -70,8 +71,10 @@ def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: 
 
 
 def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int,
-          skin: float | None = None):
-    runner, col, compile_s = prepared_runner(scenario, dtype, steps, warmup, seed, skin)
+          skin: float | None = None, kernel: str = "auto"):
+    from snowjax.step import step_kernel
+
+    runner, col, compile_s = prepared_runner(scenario, dtype, steps, warmup, seed, skin, kernel)
     times, rebuilds = [], []
     for _ in range(repeats):
         r0 = int(runner.state.rebuilds)
@@ -96,6 +99,7 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
         "bonds": obs.bonds,
         "contacts": obs.contacts,
         "compile_s": round(compile_s, 2),
+        "kernel": step_kernel(runner.engine.sim.config, runner.engine.sim.rule),
     }
 
 
@@ -132,6 +136,8 @@ def main(argv=None):
     ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
     ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: 0.024)")
     ap.add_argument("--lammps-steps", type=int, default=20000)
+    ap.add_argument("--kernel", default="auto", choices=["auto", "native", "xla"],
+                    help="Config.step_kernel (default auto: native where it builds)")
     ap.add_argument("--pin", type=int, default=None, metavar="CORE",
                     help="run on this one CPU core (before JAX starts its threads)")
     a = ap.parse_args(argv)
@@ -144,7 +150,7 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     results = []
     for s in (int(x) for x in a.scenarios.split(",")):
-        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed, a.skin)
+        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed, a.skin, a.kernel)
         print(f"scenario {s}: {r['us_per_step']} us/step (median of {a.repeats} x {a.steps} "
               f"steps), {r['rebuilds_per_1000_steps']} rebuilds/1000 steps, "
               f"{r['bonds']:.0f} bonds", file=sys.stderr)

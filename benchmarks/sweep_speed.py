@@ -29,6 +29,8 @@ def main(argv=None):
     ap.add_argument("--length", type=float, default=3.2)
     ap.add_argument("--height", type=float, default=2.5)
     ap.add_argument("--cpu-devices", type=int, default=2)
+    ap.add_argument("--kernel", default="auto", choices=["auto", "native", "xla"],
+                    help="Config.step_kernel (default auto: native where it builds)")
     a = ap.parse_args(argv)
     from snowjax.cli import host_devices
 
@@ -42,10 +44,10 @@ def main(argv=None):
     from snowjax.params import Config
     from snowjax.run import RunSpec
     from snowjax.setup import Start, build_column
-    from snowjax.step import simulator
+    from snowjax.step import simulator, step_kernel
     from snowjax.sweep import BatchEngine
 
-    cfg = Config(length=a.length, height=a.height, dtype=a.dtype)
+    cfg = Config(length=a.length, height=a.height, dtype=a.dtype, step_kernel=a.kernel)
     spec = RunSpec(config=cfg, rule="smooth", width=0.05, start=Start(v_ini=1.0))
     t0 = time.perf_counter()
     col = build_column(cfg, 0)
@@ -87,6 +89,7 @@ def main(argv=None):
         "particles": n, "dtype": a.dtype, "devices": len(jax.devices()),
         "steps": a.steps, "repeats": a.repeats, "pack_s": round(pack_s, 1),
         "target_batch8_us_per_member_step": 40.0,
+        "kernel": step_kernel(cfg, engine.rule),
     }
     del jnp
     print(json.dumps(line))

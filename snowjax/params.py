@@ -106,6 +106,7 @@ _GROUND_MASS = ("harmonic", "ball")
 _FORMATION = ("every-step", "after-breakage")
 _BONDED_DASHPOT = ("linear", "linear+bond")
 _TIME_STEP = ("fixed", "pfc-auto")
+_STEP_KERNEL = ("auto", "native", "xla")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +132,8 @@ class Config:
         broke); formation_interval: check formation every N steps (1: every step);
       bond_moment_factor: PFC's moment contribution factor in sigma, in [0, 1];
       bonded_dashpot: "linear" (k_n, k_s: PFC) or "linear+bond" (plus b kb_n A_b, b kb_s A_b).
+      step_kernel: "auto" (the native kernel, :mod:`snowjax.native`, where it builds, else
+        XLA), "native" or "xla"; the same arithmetic, derivatives always from XLA.
     """
 
     length: float = 3.2
@@ -155,6 +158,7 @@ class Config:
     bond_moment_factor: float = 1.0
     bonded_dashpot: str = "linear"
     time_step: str = "fixed"
+    step_kernel: str = "auto"
 
     def __post_init__(self):
         def positive(name):
@@ -208,6 +212,9 @@ class Config:
         if self.time_step not in _TIME_STEP:
             raise ParameterError(f"Config.time_step must be one of {_TIME_STEP}, got "
                                  f"{self.time_step!r}")
+        if self.step_kernel not in _STEP_KERNEL:
+            raise ParameterError(f"Config.step_kernel must be one of {_STEP_KERNEL}, got "
+                                 f"{self.step_kernel!r}")
         if self.time_step == "pfc-auto":
             from .stability import pfc_time_step
 

@@ -11,6 +11,8 @@ checks the neighbour criterion (:mod:`snowjax.neighbors`) and rebuilds the table
 
 from __future__ import annotations
 
+import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -25,7 +27,7 @@ from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
 from .table import TableBuilder, remap_table_history, table_builder
 
-__all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild"]
+__all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild", "step_kernel"]
 
 
 class Simulator(NamedTuple):
@@ -121,6 +123,9 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             rebuilds=jnp.zeros((), jnp.int32),
         )
 
+    kernel = step_kernel(config, rule)
+    context = _Context(system, config, rule, n_rows, space)
+
     def step_fn(state: State, schedule, token=None) -> State:
         params = schedule.at(state.time)
         # the criterion and the list only decide which pairs are looked at: not differentiated
@@ -133,39 +138,151 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         if auto_rebuild:
             state = jax.lax.cond(crit >= trigger, rebuild, lambda s: s, state)
 
-        nbr = state.neighbors.nbr  # [K, R]
-        f_row, t_row, res = _table_forces(state, nbr, n_rows, system, params, config, rule,
-                                          space.wrap, state.step if token is None else token)
-        pad = n - n_rows
-        force = jnp.concatenate([f_row, jnp.zeros((pad, 2), dtype)]) if pad else f_row
-        torque = jnp.concatenate([t_row, jnp.zeros((pad,), dtype)]) if pad else t_row
-
-        g = jnp.stack([params.gravity * jnp.sin(params.slope),
-                       -params.gravity * jnp.cos(params.slope)]).astype(dtype)
-        acc = force / system.mass[:, None] + g[None, :]
-        alpha = torque / system.inertia
-        velocity = jnp.where(mobile[:, None], state.velocity + dt * acc, 0.0)
-        omega = jnp.where(mobile, state.angular_velocity + dt * alpha, 0.0)
-        dx = dt * velocity
-        position = space.shift(state.position, dx)
-
-        bad = ~(jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)))
-        runaway = jnp.max(_row_reduce(res.overlap_ratio, jnp.maximum)) > config.max_overlap_ratio
-        # a flowing disk below the ground-disk centres has gone through the ground row
-        runaway = runaway | jnp.any(mobile & (position[:, 1] < 0.0))
-        err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
+        if kernel == "native":
+            position, velocity, omega, displacement, history, err = _native_advance(
+                state, params, context)
+        else:
+            position, velocity, omega, displacement, history, err = _advance(
+                state, params, context, state.step if token is None else token)
         return state._replace(
             position=position,
             velocity=velocity,
             angular_velocity=omega,
-            history=res.history,
-            displacement=state.displacement + dx,
+            history=history,
+            displacement=displacement,
             time=(state.step + 1).astype(dtype) * jnp.asarray(dt, dtype),
             step=state.step + 1,
-            error=state.error | err.astype(jnp.int32),
+            error=state.error | err,
         )
 
     return Simulator(init_fn, step_fn, rebuild, builder, system, config, rule)
+
+
+class _Context(NamedTuple):
+    system: System
+    config: Config
+    rule: object
+    n_rows: int
+    space: object
+
+
+def step_kernel(config: Config, rule) -> str:
+    """The kernel ``Config.step_kernel`` resolves to for ``rule``: "native" or "xla".
+
+    "auto" is "native" where :func:`snowjax.native.available` and the rule is exact or
+    smooth, else "xla" (with a RuntimeWarning, once, when the kernel did not build); "native"
+    raises :class:`ParameterError` where it cannot run.
+
+    Example::
+
+        step_kernel(Config(), ExactRule())  # "native" where a C++ compiler is installed
+    """
+    from . import native
+    from .rules import ExactRule, SmoothRule
+
+    if config.step_kernel == "xla":
+        return "xla"
+    known = isinstance(rule, ExactRule | SmoothRule)
+    if known and native.available():
+        return "native"
+    why = (native.build_error() if known else
+           f"the native kernel knows the exact and smooth rules only, not {rule!r}")
+    if config.step_kernel == "native":
+        raise ParameterError(f"Config.step_kernel 'native' cannot run here: {why}. "
+                             "Allowed: 'auto' (native where it can run), 'xla'")
+    if known and not _WARNED:  # a build failure costs speed, never results: say so once
+        _WARNED.append(why)
+        warnings.warn(f"snowjax: the native step kernel is not available ({why}); the step "
+                      "runs on XLA (same physics, slower)", RuntimeWarning, stacklevel=2)
+    return "xla"
+
+
+_WARNED: list = []
+
+
+def _advance(state: State, params, ctx: _Context, token):
+    """Forces, leapfrog update and failure bits of one step (XLA): (position, velocity,
+    omega, displacement, history, error bits [] int32)."""
+    system, config = ctx.system, ctx.config
+    mobile, dt, dtype = system.mobile, config.dt, state.position.dtype
+    n, n_rows = state.position.shape[0], ctx.n_rows
+    f_row, t_row, res = _table_forces(state, state.neighbors.nbr, n_rows, system, params,
+                                      config, ctx.rule, ctx.space.wrap, token)
+    pad = n - n_rows
+    force = jnp.concatenate([f_row, jnp.zeros((pad, 2), dtype)]) if pad else f_row
+    torque = jnp.concatenate([t_row, jnp.zeros((pad,), dtype)]) if pad else t_row
+
+    acc = force / system.mass[:, None] + _gravity(params, dtype)[None, :]
+    alpha = torque / system.inertia
+    velocity = jnp.where(mobile[:, None], state.velocity + dt * acc, 0.0)
+    omega = jnp.where(mobile, state.angular_velocity + dt * alpha, 0.0)
+    dx = dt * velocity
+    position = ctx.space.shift(state.position, dx)
+
+    bad = ~(jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)))
+    runaway = (jnp.max(_row_reduce(res.overlap_ratio, jnp.maximum))
+               > config.max_overlap_ratio)
+    # a flowing disk below the ground-disk centres has gone through the ground row
+    runaway = runaway | jnp.any(mobile & (position[:, 1] < 0.0))
+    err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
+    return (position, velocity, omega, state.displacement + dx, res.history,
+            err.astype(jnp.int32))
+
+
+def _gravity(params, dtype):
+    return jnp.stack([params.gravity * jnp.sin(params.slope),
+                      -params.gravity * jnp.cos(params.slope)]).astype(dtype)
+
+
+def _native_advance(state: State, params, ctx: _Context):
+    """:func:`_advance` as one native kernel call (:mod:`snowjax.native`), with the XLA
+    step's derivatives."""
+    out = _native_differentiable(state, params, ctx)
+    return (*out[:5], out[5].astype(jnp.int32))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _native_differentiable(state: State, params, ctx: _Context):
+    from . import native
+    from .rules import SmoothRule
+
+    system, config, dtype = ctx.system, ctx.config, state.position.dtype
+    width = ctx.rule.width if isinstance(ctx.rule, SmoothRule) else 1.0
+    g = _gravity(params, dtype)
+    loads = (params.youngs_modulus, params.bond_youngs_modulus, params.stiffness_ratio,
+             params.friction, params.ground_friction, params.damping_normal,
+             params.damping_shear, params.bond_force, params.bond_strength,
+             params.shear_strength_ratio, g[0], g[1], width)  # native.PARAM_FIELDS
+    vec = jnp.stack([jnp.asarray(v, dtype) for v in loads])
+    h = state.history
+    shapes = [state.position, state.velocity, state.angular_velocity, state.displacement, *h]
+    out_types = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in shapes]
+    out_types.append(jax.ShapeDtypeStruct((), jnp.int32))
+    call = jax.ffi.ffi_call(native.TARGET, out_types, vmap_method="sequential")
+    out = call(state.position, state.velocity, state.angular_velocity, state.displacement,
+               jnp.asarray(system.radius, dtype), jnp.asarray(system.mass, dtype),
+               jnp.asarray(system.inertia, dtype), jnp.asarray(system.mobile, jnp.int32),
+               state.neighbors.nbr.astype(jnp.int32), *h, vec, state.step.astype(jnp.int32),
+               dt=np.float64(config.dt), length=np.float64(config.length),
+               max_overlap=np.float64(config.max_overlap_ratio),
+               moment_factor=np.float64(config.bond_moment_factor),
+               ball=np.int64(config.ground_damping_mass == "ball"),
+               bond_dashpot=np.int64(config.bonded_dashpot == "linear+bond"),
+               dp_mode=np.int64(config.dp_mode),
+               after_breakage=np.int64(config.bond_formation == "after-breakage"),
+               interval=np.int64(config.formation_interval),
+               rule=np.int64(isinstance(ctx.rule, SmoothRule)),
+               nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP))
+    return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype))
+
+
+@_native_differentiable.defjvp
+def _native_jvp(ctx: _Context, primals, tangents):
+    def xla(state, params):
+        out = _advance(state, params, ctx, state.step)
+        return (*out[:5], out[5].astype(state.position.dtype))
+
+    return jax.jvp(xla, primals, tangents)
 
 
 def _table_forces(state: State, nbr, n_rows: int, system: System, params, config: Config, rule,

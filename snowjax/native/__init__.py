@@ -1,0 +1,110 @@
+"""A native CPU kernel for the table step: one XLA FFI custom call per step.
+
+``step.cc`` is the pair law and the leapfrog update of :mod:`snowjax.step` written as one C++
+loop over the table's owned slots, so a step is one kernel instead of about a hundred small
+XLA ones. It is compiled on first use with the system's C++ compiler (``$CXX``, else ``g++``)
+into ``$SNOWJAX_CACHE`` (default ``~/.cache/snowjax``), keyed by the source, the compiler and
+the CPU, and registered with ``jax.ffi``. :func:`available` says whether that worked, and
+:func:`build_error` why not. ``Config.step_kernel`` chooses the kernel; derivatives always
+come from the XLA step (``snowjax.step``). Measurements: docs/PERFORMANCE.md.
+
+Example::
+
+    from snowjax import native
+    native.available()  # True where a C++ compiler is installed
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+__all__ = ["PARAM_FIELDS", "TARGET", "available", "build_error", "library_path"]
+
+TARGET = "snowjax_step"
+"""The FFI target name of the step kernel."""
+
+PARAM_FIELDS = ("youngs_modulus", "bond_youngs_modulus", "stiffness_ratio", "friction",
+                "ground_friction", "damping_normal", "damping_shear", "bond_force",
+                "bond_strength", "shear_strength_ratio", "gravity_x", "gravity_y", "width")
+"""Order of the kernel's parameter vector (``enum P`` in step.cc)."""
+
+_SOURCE = Path(__file__).with_name("step.cc")
+# no FMA contraction (XLA's CPU step has none); no trapping math and OpenMP SIMD so that the
+# branch-free loops vectorise; values as in IEEE arithmetic otherwise (no -ffast-math)
+_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
+          "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC")
+_state: dict = {}
+
+
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CXX", "g++"))
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "flags")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def library_path() -> Path:
+    """Where the compiled kernel for this source, compiler and CPU lives."""
+    import jax
+
+    cxx = _compiler() or "none"
+    key = hashlib.sha256(b"\0".join([
+        _SOURCE.read_bytes(), cxx.encode(), " ".join(_FLAGS).encode(), _cpu().encode(),
+        jax.__version__.encode()])).hexdigest()[:16]
+    root = Path(os.environ.get("SNOWJAX_CACHE", Path.home() / ".cache" / "snowjax"))
+    return root / "native" / key / "libsnowjax_step.so"
+
+
+def _build(lib: Path) -> None:
+    import jax.ffi
+
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set $CXX or install g++)")
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=lib.parent, suffix=".so", delete=False) as tmp:
+        out = Path(tmp.name)
+    cmd = [cxx, *_FLAGS, "-w", "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", str(out),
+           "-lmvec", "-lm"]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        out.unlink(missing_ok=True)
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+    os.replace(out, lib)  # atomic: concurrent builders (pytest -n 2) never see half a file
+
+
+def available() -> bool:
+    """Whether the native step kernel is compiled and registered (builds it on first call)."""
+    if "ok" not in _state:
+        import jax
+
+        try:
+            lib = library_path()
+            if not lib.exists():
+                _build(lib)
+            handle = ctypes.cdll.LoadLibrary(str(lib))
+            jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.SnowjaxStep),
+                                        platform="cpu")
+            _state.update(ok=True, error=None, handle=handle)
+        except Exception as exc:  # noqa: BLE001 - any failure means: use the XLA step
+            _state.update(ok=False, error=f"{type(exc).__name__}: {exc}")
+    return _state["ok"]
+
+
+def build_error() -> str | None:
+    """Why :func:`available` is False (None when it is True or was not asked yet)."""
+    return _state.get("error")

@@ -1,0 +1,343 @@
+// One leapfrog step of the contact table as one XLA FFI custom call (CPU).
+//
+// The arithmetic of snowjax.forces.pair_law and of snowjax.step's leapfrog update, over the
+// owned slots of the [K, R] table (each pair once, in canonical order, its force added to both
+// ends). It differs from the XLA step only in rounding: the order of the per-disk sums, and
+// reciprocals where the XLA step divides. Loops are branch-free so that GCC vectorises them.
+// tests/test_native.py checks both steps against each other; the layout: docs/PERFORMANCE.md.
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// Params vector layout (snowjax.native.PARAM_FIELDS).
+enum P {
+  kE, kEb, kKappa, kMuP, kMuG, kBetaN, kBetaS, kFa, kSigmaB, kTauRatio, kGx, kGy, kWidth, kNP
+};
+
+// glibc's vector exp (libmvec), so that the smooth rule's loop vectorises too
+extern "C" {
+__attribute__((simd("notinbranch"))) double exp(double) noexcept;
+__attribute__((simd("notinbranch"))) float expf(float) noexcept;
+}
+
+inline double exp_(double x) { return ::exp(x); }
+inline float exp_(float x) { return ::expf(x); }
+
+template <typename T>
+T sigmoid(T x) {
+  // jax.nn.sigmoid lowers to XLA's logistic: 1 / (1 + exp(-x))
+  return T(1) / (T(1) + exp_(-x));
+}
+
+struct Options {
+  double dt, length, max_overlap, moment_factor;
+  int64_t ball, bond_dashpot, dp_mode, after_breakage, interval, rule;
+  int64_t nan_bit, overlap_bit;
+};
+
+template <typename T, bool SMOOTH>
+int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, const T* vel,
+             const T* omg, const T* disp, const T* rad, const T* mass, const T* inert,
+             const int32_t* mobile, const int32_t* nbr, const T* const* hist, const T* par,
+             int32_t step, T* pos_o, T* vel_o, T* omg_o, T* disp_o, T* const* hist_o) {
+  const T dt = T(o.dt), L = T(o.length), half = T(0.5), two = T(2), zero = T(0);
+  const T floor_ = T(1e-6), eps = T(1e-9), eps2 = T(1e-9 * 1e-9);
+  const T E = par[kE], Eb = par[kEb], kappa = par[kKappa], mu_p = par[kMuP], mu_g = par[kMuG];
+  const T beta_n = par[kBetaN], beta_s = par[kBetaS], Fa = par[kFa], sigma_b = par[kSigmaB];
+  const T tau_b = par[kTauRatio] * sigma_b, w = par[kWidth];
+  const T mf = T(o.moment_factor), two_thirds = T(2.0 / 3.0);
+  const T inv_L = T(1) / L, inv_kappa = T(1) / kappa;
+  const bool form_now = o.interval <= 1 || (step % o.interval) == 0;
+  const bool ball = o.ball != 0, bond_dashpot = o.bond_dashpot != 0;
+  const bool clamp_fn = o.dp_mode == 1 || o.dp_mode == 3;
+  const bool no_slip_damp = o.dp_mode == 2 || o.dp_mode == 3;
+  const bool after_breakage = o.after_breakage != 0;
+  std::vector<T> fx_sum(n, zero), fy_sum(n, zero), t_sum(n, zero);
+  std::vector<T> FX(R), FY(R), TA(R);
+  // per-disk columns (structure of arrays), and column k's other ends gathered contiguously
+  std::vector<T> X(n), Y(n), VX(n), VY(n), MOB(n);
+  for (int64_t d = 0; d < n; ++d) {
+    X[d] = pos[2 * d]; Y[d] = pos[2 * d + 1]; VX[d] = vel[2 * d]; VY[d] = vel[2 * d + 1];
+    MOB[d] = mobile[d] != 0 ? T(1) : zero;
+  }
+  std::vector<T> OX(R), OY(R), OVX(R), OVY(R), OW(R), ORAD(R), OMASS(R), OMOB(R);
+  T max_ratio = zero;
+  const int32_t R32 = int32_t(R), n32 = int32_t(n);
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* nb = nbr + k * R;
+    const T* h_shear = hist[0] + k * R;
+    const T* h_bond = hist[1] + k * R;
+    const T* h_bn = hist[2] + k * R;
+    const T* h_bs = hist[3] + k * R;
+    const T* h_bm = hist[4] + k * R;
+    T* o_shear = hist_o[0] + k * R;
+    T* o_bond = hist_o[1] + k * R;
+    T* o_bn = hist_o[2] + k * R;
+    T* o_bs = hist_o[3] + k * R;
+    T* o_bm = hist_o[4] + k * R;
+    for (int32_t i = 0; i < R32; ++i) {  // pass 0: gather the other ends
+      const int32_t j = nb[i] < n32 ? nb[i] : n32 - 1;
+      OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
+      ORAD[i] = rad[j]; OMASS[i] = mass[j]; OMOB[i] = MOB[j];
+    }
+    // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
+#pragma omp simd reduction(max : max_ratio)
+    for (int32_t i = 0; i < R32; ++i) {
+      // indices as T (exact below 2^24 disks), so that every mask has the width of T
+      const T fj = T(nb[i]);
+      const bool valid = fj < T(n32);
+      const bool first = T(i) < fj;  // canonical order: the lower index is end a
+      // both ends' values loaded first, then ordered (a select of loaded values vectorises,
+      // a select of addresses would be a gather)
+      const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
+      const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
+      const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
+      const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
+      const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
+      const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
+      T bx = xa - xb;
+      bx = bx - L * std::rint(bx * inv_L);
+      const T by = ya - yb;
+      // --- kinematics
+      const T sq = bx * bx + by * by;
+      const T root = std::sqrt(sq);
+      const T dist = sq > eps2 ? root : eps;
+      const T inv_dist = T(1) / dist;
+      const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
+      const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
+      const T overlap = (ra + rb) - dist;
+      const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
+      const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
+      const T spin = arm_i * wa + arm_j * wb;
+      const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
+      const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
+      const T vrx = (vxa - vxb) - spin * tx;
+      const T vry = (vya - vyb) - spin * ty;
+      const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
+      // --- linear contact
+      const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
+      const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
+      const bool ground = mob_a * mob_b == zero;
+      const bool touching = (overlap > zero) & valid;
+      const T rmin = ra < rb ? ra : rb;
+      const T inv_sum = T(1) / (ra + rb);
+      const T k_n = E * two * rmin * inv_sum;
+      const T k_s = k_n * inv_kappa;
+      const T m_red = ma * mb / (ma + mb);
+      const T m_c = (ball & ground) ? (mob_a != zero ? ma : mb) : m_red;
+      const T area = two * rmin;
+      const T inertia_b = two_thirds * (rmin * rmin * rmin);
+      const T kbn = Eb * inv_sum;
+      const T kbs = kbn * inv_kappa;
+      const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
+      const T bond_old = h_bond[i];
+      const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
+      const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
+      const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
+      const T fn_damp = -(two * beta_n * std::sqrt(m_c * k_n_damp)) * v_n;
+      T fn = touching ? fn_spring + fn_damp : zero;
+      fn = clamp_fn & (fn < zero) ? zero : fn;
+      const T mu = ground ? mu_g : mu_p;
+      const T trial = h_shear[i] - k_s * v_t * dt;
+      const T limit = mu * fn_spring;
+      const bool slip = std::abs(trial) > limit;
+      const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
+      const T fs_spring = touching ? capped : zero;
+      const bool sliding = slip & touching;
+      T fs_damp = -(two * beta_s * std::sqrt(m_c * k_s_damp)) * v_t;
+      fs_damp = no_slip_damp & sliding ? zero : fs_damp;
+      const T fs = touching ? fs_spring + fs_damp : zero;
+      // --- parallel bond
+      const T fb_n = h_bn[i] - gk_n * v_n * dt;
+      const T fb_s = h_bs[i] - gk_s * v_t * dt;
+      const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
+      const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
+      // R_b / I_b = 1.5 / R_b^2
+      const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
+      const T tau = std::abs(fb_s) * inv_area;
+      const T cf = std::sqrt(fn * fn + fs * fs);
+      T surv, form;
+      if constexpr (SMOOTH) {
+        surv = sigmoid((T(1) - sigma / sigma_b) / w) * sigmoid((T(1) - tau / tau_b) / w);
+        form = sigmoid((cf / Fa - T(1)) / w);
+      } else {
+        surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
+        form = cf > Fa ? T(1) : zero;
+      }
+      T kept = bond_old < surv ? bond_old : surv;
+      kept = valid ? kept : zero;
+      T formed = touching & !ground ? form : zero;
+      kept = kept > floor_ ? kept : zero;
+      formed = after_breakage ? formed * (T(1) - (bond_old - kept)) : formed;
+      formed = form_now ? formed : zero;
+      formed = formed > floor_ ? formed : zero;
+      const T bond = kept > formed ? kept : formed;
+      // --- outputs (padding: zero)
+      const T scale = kept > zero ? T(1) : zero;
+      o_shear[i] = fs_spring;
+      o_bond[i] = bond;
+      o_bn[i] = scale * fb_n;
+      o_bs[i] = scale * fb_s;
+      o_bm[i] = scale * m_b;
+      const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
+      const T ratio = valid ? overlap * inv_rmin : zero;
+      max_ratio = ratio > max_ratio ? ratio : max_ratio;
+      // the owner's share (row i, contiguous) here; the other end's in pass 2
+      const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
+      const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
+      const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
+      const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
+      fx_sum[i] += first ? fx_p : -fx_p;
+      fy_sum[i] += first ? fy_p : -fy_p;
+      t_sum[i] += first ? tq_a : tq_b;
+      FX[i] = first ? -fx_p : fx_p;
+      FY[i] = first ? -fy_p : fy_p;
+      TA[i] = first ? tq_b : tq_a;
+    }
+    // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
+    for (int32_t i = 0; i < R32; ++i) {
+      const int32_t j = nb[i] < n32 ? nb[i] : n32 - 1;
+      fx_sum[j] += FX[i]; fy_sum[j] += FY[i]; t_sum[j] += TA[i];
+    }
+  }
+  T bad = zero, below = zero;
+  const T gx = par[kGx], gy = par[kGy];
+#pragma omp simd reduction(+ : bad, below)
+  for (int32_t d = 0; d < n32; ++d) {
+    const bool mob = MOB[d] != zero;
+    const bool rowed = d < R32;  // disks beyond the table's rows get no force (as the XLA step)
+    const T fxd = rowed ? fx_sum[d] : zero, fyd = rowed ? fy_sum[d] : zero;
+    const T td = rowed ? t_sum[d] : zero;
+    const T inv_m = T(1) / mass[d];
+    const T ax = fxd * inv_m + gx, ay = fyd * inv_m + gy;
+    const T alpha = td / inert[d];
+    const T vx = mob ? VX[d] + dt * ax : zero, vy = mob ? VY[d] + dt * ay : zero;
+    const T wn = mob ? omg[d] + dt * alpha : zero;
+    const T dx = dt * vx, dy = dt * vy;
+    T x = X[d] + dx;
+    x = x - L * std::floor(x * inv_L);
+    const T y = Y[d] + dy;
+    pos_o[2 * d] = x; pos_o[2 * d + 1] = y;
+    vel_o[2 * d] = vx; vel_o[2 * d + 1] = vy;
+    omg_o[d] = wn;
+    disp_o[2 * d] = disp[2 * d] + dx; disp_o[2 * d + 1] = disp[2 * d + 1] + dy;
+    // x - x is 0 for a finite x and NaN for inf or NaN
+    const T probe = (x - x) + (y - y) + (vx - vx) + (vy - vy);
+    bad += probe == zero ? zero : T(1);
+    below += (mob & (y < zero)) ? T(1) : zero;
+  }
+  int32_t err = 0;
+  if (bad > zero) err |= int32_t(o.nan_bit);
+  if (max_ratio > T(o.max_overlap) || below > zero) err |= int32_t(o.overlap_bit);
+  return err;
+}
+
+template <typename T>
+ffi::Error Dispatch(const Options& o, ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
+                    ffi::AnyBuffer disp, ffi::AnyBuffer rad, ffi::AnyBuffer mass,
+                    ffi::AnyBuffer inert, ffi::Buffer<ffi::S32> mobile,
+                    ffi::Buffer<ffi::S32> nbr, ffi::AnyBuffer h0, ffi::AnyBuffer h1,
+                    ffi::AnyBuffer h2, ffi::AnyBuffer h3, ffi::AnyBuffer h4, ffi::AnyBuffer par,
+                    ffi::Buffer<ffi::S32> step, ffi::Result<ffi::AnyBuffer> pos_o,
+                    ffi::Result<ffi::AnyBuffer> vel_o, ffi::Result<ffi::AnyBuffer> omg_o,
+                    ffi::Result<ffi::AnyBuffer> disp_o, ffi::Result<ffi::AnyBuffer> g0,
+                    ffi::Result<ffi::AnyBuffer> g1, ffi::Result<ffi::AnyBuffer> g2,
+                    ffi::Result<ffi::AnyBuffer> g3, ffi::Result<ffi::AnyBuffer> g4,
+                    ffi::Result<ffi::Buffer<ffi::S32>> err) {
+  const int64_t n = rad.element_count();
+  auto dims = nbr.dimensions();
+  if (dims.size() != 2) return ffi::Error::InvalidArgument("nbr must be [K, R]");
+  if (par.element_count() != kNP) return ffi::Error::InvalidArgument("params vector size");
+  const T* hist[5] = {h0.typed_data<T>(), h1.typed_data<T>(), h2.typed_data<T>(),
+                      h3.typed_data<T>(), h4.typed_data<T>()};
+  T* hist_o[5] = {g0->typed_data<T>(), g1->typed_data<T>(), g2->typed_data<T>(),
+                  g3->typed_data<T>(), g4->typed_data<T>()};
+  auto step_fn = o.rule == 0 ? Step<T, false> : Step<T, true>;
+  err->typed_data()[0] = step_fn(
+      o, n, dims[0], dims[1], pos.typed_data<T>(), vel.typed_data<T>(), omg.typed_data<T>(),
+      disp.typed_data<T>(), rad.typed_data<T>(), mass.typed_data<T>(), inert.typed_data<T>(),
+      mobile.typed_data(), nbr.typed_data(), hist, par.typed_data<T>(), step.typed_data()[0],
+      pos_o->typed_data<T>(), vel_o->typed_data<T>(), omg_o->typed_data<T>(),
+      disp_o->typed_data<T>(), hist_o);
+  return ffi::Error::Success();
+}
+
+ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
+                    ffi::AnyBuffer disp, ffi::AnyBuffer rad, ffi::AnyBuffer mass,
+                    ffi::AnyBuffer inert, ffi::Buffer<ffi::S32> mobile,
+                    ffi::Buffer<ffi::S32> nbr, ffi::AnyBuffer h0, ffi::AnyBuffer h1,
+                    ffi::AnyBuffer h2, ffi::AnyBuffer h3, ffi::AnyBuffer h4, ffi::AnyBuffer par,
+                    ffi::Buffer<ffi::S32> step, ffi::Result<ffi::AnyBuffer> pos_o,
+                    ffi::Result<ffi::AnyBuffer> vel_o, ffi::Result<ffi::AnyBuffer> omg_o,
+                    ffi::Result<ffi::AnyBuffer> disp_o, ffi::Result<ffi::AnyBuffer> g0,
+                    ffi::Result<ffi::AnyBuffer> g1, ffi::Result<ffi::AnyBuffer> g2,
+                    ffi::Result<ffi::AnyBuffer> g3, ffi::Result<ffi::AnyBuffer> g4,
+                    ffi::Result<ffi::Buffer<ffi::S32>> err, double dt, double length,
+                    double max_overlap, double moment_factor, int64_t ball, int64_t bond_dashpot,
+                    int64_t dp_mode, int64_t after_breakage, int64_t interval, int64_t rule,
+                    int64_t nan_bit, int64_t overlap_bit) {
+  const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
+                  after_breakage, interval, rule, nan_bit, overlap_bit};
+  switch (pos.element_type()) {
+    case ffi::F32:
+      return Dispatch<float>(o, pos, vel, omg, disp, rad, mass, inert, mobile, nbr, h0, h1, h2,
+                             h3, h4, par, step, pos_o, vel_o, omg_o, disp_o, g0, g1, g2, g3, g4,
+                             err);
+    case ffi::F64:
+      return Dispatch<double>(o, pos, vel, omg, disp, rad, mass, inert, mobile, nbr, h0, h1, h2,
+                              h3, h4, par, step, pos_o, vel_o, omg_o, disp_o, g0, g1, g2, g3, g4,
+                              err);
+    default:
+      return ffi::Error::InvalidArgument("snowjax_step: float32 or float64 only");
+  }
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    SnowjaxStep, StepImpl,
+    ffi::Ffi::Bind()
+        .Arg<ffi::AnyBuffer>()  // position
+        .Arg<ffi::AnyBuffer>()  // velocity
+        .Arg<ffi::AnyBuffer>()  // angular velocity
+        .Arg<ffi::AnyBuffer>()  // displacement
+        .Arg<ffi::AnyBuffer>()  // radius
+        .Arg<ffi::AnyBuffer>()  // mass
+        .Arg<ffi::AnyBuffer>()  // inertia
+        .Arg<ffi::Buffer<ffi::S32>>()  // mobile
+        .Arg<ffi::Buffer<ffi::S32>>()  // nbr [K, R]
+        .Arg<ffi::AnyBuffer>()  // history: shear
+        .Arg<ffi::AnyBuffer>()  // bond
+        .Arg<ffi::AnyBuffer>()  // bond_normal
+        .Arg<ffi::AnyBuffer>()  // bond_shear
+        .Arg<ffi::AnyBuffer>()  // bond_moment
+        .Arg<ffi::AnyBuffer>()  // params vector
+        .Arg<ffi::Buffer<ffi::S32>>()  // step
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::AnyBuffer>()
+        .Ret<ffi::Buffer<ffi::S32>>()
+        .Attr<double>("dt")
+        .Attr<double>("length")
+        .Attr<double>("max_overlap")
+        .Attr<double>("moment_factor")
+        .Attr<int64_t>("ball")
+        .Attr<int64_t>("bond_dashpot")
+        .Attr<int64_t>("dp_mode")
+        .Attr<int64_t>("after_breakage")
+        .Attr<int64_t>("interval")
+        .Attr<int64_t>("rule")
+        .Attr<int64_t>("nan_bit")
+        .Attr<int64_t>("overlap_bit"));
