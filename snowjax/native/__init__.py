@@ -78,8 +78,7 @@ def _build(lib: Path) -> None:
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=lib.parent, suffix=".so", delete=False) as tmp:
         out = Path(tmp.name)
-    cmd = [cxx, *_FLAGS, "-w", "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", str(out),
-           "-lmvec", "-lm"]
+    cmd = [cxx, *_FLAGS, "-w", "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         out.unlink(missing_ok=True)

@@ -7,6 +7,7 @@
 // tests/test_native.py checks both steps against each other; the layout: docs/PERFORMANCE.md.
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -20,14 +21,35 @@ enum P {
   kE, kEb, kKappa, kMuP, kMuG, kBetaN, kBetaS, kFa, kSigmaB, kTauRatio, kGx, kGy, kWidth, kNP
 };
 
-// glibc's vector exp (libmvec), so that the smooth rule's loop vectorises too
-extern "C" {
-__attribute__((simd("notinbranch"))) double exp(double) noexcept;
-__attribute__((simd("notinbranch"))) float expf(float) noexcept;
-}
+// exp(x) as branch-free arithmetic, so that the smooth rule's loop vectorises (glibc's scalar
+// exp does not): x = k ln 2 + r with |r| <= ln 2 / 2, a Taylor polynomial in r (degree 7 for
+// float, 13 for double: truncation below 1 ulp), times 2^k built in the exponent bits.
+template <typename T> struct ExpConst;
+template <> struct ExpConst<float> {
+  using I = int32_t;
+  static constexpr int kDegree = 7, kMant = 23, kBias = 127;
+  static constexpr float kLo = -87.0f, kHi = 88.0f;
+};
+template <> struct ExpConst<double> {
+  using I = int64_t;
+  static constexpr int kDegree = 13, kMant = 52, kBias = 1023;
+  static constexpr double kLo = -708.0, kHi = 709.0;
+};
 
-inline double exp_(double x) { return ::exp(x); }
-inline float exp_(float x) { return ::expf(x); }
+template <typename T>
+inline T exp_(T x) {
+  using C = ExpConst<T>;
+  using I = typename C::I;
+  x = x < T(C::kLo) ? T(C::kLo) : (x > T(C::kHi) ? T(C::kHi) : x);
+  const T k = std::rint(x * T(1.4426950408889634));
+  const T r = (x - k * T(0.693145751953125)) - k * T(1.428606820309417232e-6);
+  T p = T(1);
+  for (int d = C::kDegree; d >= 1; --d) p = T(1) + p * r / T(d);  // Horner, 1 + r (1 + r/2 ...)
+  const I bits = (I(k) + I(C::kBias)) << C::kMant;
+  T scale;
+  std::memcpy(&scale, &bits, sizeof(T));
+  return p * scale;
+}
 
 template <typename T>
 T sigmoid(T x) {
