@@ -260,36 +260,6 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   return err;
 }
 
-template <typename T>
-ffi::Error Dispatch(const Options& o, ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
-                    ffi::AnyBuffer disp, ffi::AnyBuffer rad, ffi::AnyBuffer mass,
-                    ffi::AnyBuffer inert, ffi::Buffer<ffi::S32> mobile,
-                    ffi::Buffer<ffi::S32> nbr, ffi::AnyBuffer h0, ffi::AnyBuffer h1,
-                    ffi::AnyBuffer h2, ffi::AnyBuffer h3, ffi::AnyBuffer h4, ffi::AnyBuffer par,
-                    ffi::Buffer<ffi::S32> step, ffi::Result<ffi::AnyBuffer> pos_o,
-                    ffi::Result<ffi::AnyBuffer> vel_o, ffi::Result<ffi::AnyBuffer> omg_o,
-                    ffi::Result<ffi::AnyBuffer> disp_o, ffi::Result<ffi::AnyBuffer> g0,
-                    ffi::Result<ffi::AnyBuffer> g1, ffi::Result<ffi::AnyBuffer> g2,
-                    ffi::Result<ffi::AnyBuffer> g3, ffi::Result<ffi::AnyBuffer> g4,
-                    ffi::Result<ffi::Buffer<ffi::S32>> err) {
-  const int64_t n = rad.element_count();
-  auto dims = nbr.dimensions();
-  if (dims.size() != 2) return ffi::Error::InvalidArgument("nbr must be [K, R]");
-  if (par.element_count() != kNP) return ffi::Error::InvalidArgument("params vector size");
-  const T* hist[5] = {h0.typed_data<T>(), h1.typed_data<T>(), h2.typed_data<T>(),
-                      h3.typed_data<T>(), h4.typed_data<T>()};
-  T* hist_o[5] = {g0->typed_data<T>(), g1->typed_data<T>(), g2->typed_data<T>(),
-                  g3->typed_data<T>(), g4->typed_data<T>()};
-  auto step_fn = o.rule == 0 ? Step<T, false> : Step<T, true>;
-  err->typed_data()[0] = step_fn(
-      o, n, dims[0], dims[1], pos.typed_data<T>(), vel.typed_data<T>(), omg.typed_data<T>(),
-      disp.typed_data<T>(), rad.typed_data<T>(), mass.typed_data<T>(), inert.typed_data<T>(),
-      mobile.typed_data(), nbr.typed_data(), hist, par.typed_data<T>(), step.typed_data()[0],
-      pos_o->typed_data<T>(), vel_o->typed_data<T>(), omg_o->typed_data<T>(),
-      disp_o->typed_data<T>(), hist_o);
-  return ffi::Error::Success();
-}
-
 ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     ffi::AnyBuffer disp, ffi::AnyBuffer rad, ffi::AnyBuffer mass,
                     ffi::AnyBuffer inert, ffi::Buffer<ffi::S32> mobile,
@@ -306,15 +276,29 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     int64_t nan_bit, int64_t overlap_bit) {
   const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
                   after_breakage, interval, rule, nan_bit, overlap_bit};
+  auto dims = nbr.dimensions();
+  if (dims.size() != 2) return ffi::Error::InvalidArgument("nbr must be [K, R]");
+  if (par.element_count() != kNP) return ffi::Error::InvalidArgument("params vector size");
+  auto run = [&](auto zero) {  // the same call for T = float and T = double
+    using T = decltype(zero);
+    const T* hist[5] = {h0.typed_data<T>(), h1.typed_data<T>(), h2.typed_data<T>(),
+                        h3.typed_data<T>(), h4.typed_data<T>()};
+    T* hist_o[5] = {g0->typed_data<T>(), g1->typed_data<T>(), g2->typed_data<T>(),
+                    g3->typed_data<T>(), g4->typed_data<T>()};
+    auto step_fn = o.rule == 0 ? Step<T, false> : Step<T, true>;
+    err->typed_data()[0] = step_fn(
+        o, rad.element_count(), dims[0], dims[1], pos.typed_data<T>(), vel.typed_data<T>(),
+        omg.typed_data<T>(), disp.typed_data<T>(), rad.typed_data<T>(), mass.typed_data<T>(),
+        inert.typed_data<T>(), mobile.typed_data(), nbr.typed_data(), hist,
+        par.typed_data<T>(), step.typed_data()[0], pos_o->typed_data<T>(),
+        vel_o->typed_data<T>(), omg_o->typed_data<T>(), disp_o->typed_data<T>(), hist_o);
+    return ffi::Error::Success();
+  };
   switch (pos.element_type()) {
     case ffi::F32:
-      return Dispatch<float>(o, pos, vel, omg, disp, rad, mass, inert, mobile, nbr, h0, h1, h2,
-                             h3, h4, par, step, pos_o, vel_o, omg_o, disp_o, g0, g1, g2, g3, g4,
-                             err);
+      return run(0.0f);
     case ffi::F64:
-      return Dispatch<double>(o, pos, vel, omg, disp, rad, mass, inert, mobile, nbr, h0, h1, h2,
-                              h3, h4, par, step, pos_o, vel_o, omg_o, disp_o, g0, g1, g2, g3, g4,
-                              err);
+      return run(0.0);
     default:
       return ffi::Error::InvalidArgument("snowjax_step: float32 or float64 only");
   }
