@@ -132,8 +132,9 @@ class Config:
         broke); formation_interval: check formation every N steps (1: every step);
       bond_moment_factor: PFC's moment contribution factor in sigma, in [0, 1];
       bonded_dashpot: "linear" (k_n, k_s: PFC) or "linear+bond" (plus b kb_n A_b, b kb_s A_b).
-      step_kernel: "auto" (the native kernel, :mod:`snowjax.native`, where it builds, else
-        XLA), "native" or "xla"; the same arithmetic, derivatives always from XLA.
+      step_kernel: "xla" (default), "auto" (the native kernel, :mod:`snowjax.native`, where
+        it builds, else XLA) or "native"; the same arithmetic to round-off, derivatives
+        always from XLA.
     """
 
     length: float = 3.2
@@ -158,7 +159,7 @@ class Config:
     bond_moment_factor: float = 1.0
     bonded_dashpot: str = "linear"
     time_step: str = "fixed"
-    step_kernel: str = "auto"
+    step_kernel: str = "xla"
 
     def __post_init__(self):
         def positive(name):

@@ -118,11 +118,12 @@ def test_step_kernel_choices_are_checked():
         survival = ExactRule.survival
         formation = ExactRule.formation
 
-    assert step_kernel(Config(), OtherRule()) == "xla"  # auto: the XLA step for other rules
+    # auto: the XLA step for other rules
+    assert step_kernel(Config(step_kernel="auto"), OtherRule()) == "xla"
     with pytest.raises(ParameterError, match="knows the exact and smooth rules only"):
         step_kernel(Config(step_kernel="native"), OtherRule())
-    assert step_kernel(Config(step_kernel="xla"), ExactRule()) == "xla"
-    assert step_kernel(Config(), ExactRule()) == "native"
+    assert step_kernel(Config(), ExactRule()) == "xla"  # the default
+    assert step_kernel(Config(step_kernel="auto"), ExactRule()) == "native"
 
 
 def test_a_failed_build_falls_back_to_xla_with_a_warning(monkeypatch):
@@ -131,6 +132,6 @@ def test_a_failed_build_falls_back_to_xla_with_a_warning(monkeypatch):
     monkeypatch.setattr(native, "_state", {"ok": False, "error": "RuntimeError: no g++"})
     monkeypatch.setattr(step_module, "_WARNED", [])
     with pytest.warns(RuntimeWarning, match=r"\(RuntimeError: no g\+\+\); the step runs on XLA"):
-        assert step_kernel(Config(), ExactRule()) == "xla"
+        assert step_kernel(Config(step_kernel="auto"), ExactRule()) == "xla"
     with pytest.raises(ParameterError, match="no g"):
         step_kernel(Config(step_kernel="native"), ExactRule())
