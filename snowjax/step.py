@@ -175,7 +175,7 @@ def step_kernel(config: Config, rule) -> str:
 
     Example::
 
-        step_kernel(Config(), ExactRule())  # "native" where a C++ compiler is installed
+        step_kernel(Config(step_kernel="auto"), ExactRule())  # "native" where g++ is found
     """
     from . import native
     from .rules import ExactRule, SmoothRule
