@@ -12,6 +12,8 @@ Usage::
     python benchmarks/readings_study.py --out docs/readings --readings baseline,a,c0 \
         --scenarios 1,2,3,5,7 --seeds 3 --workers 2
     python benchmarks/readings_study.py --out docs/readings --summary-only
+
+``--kernel`` (default auto) sets ``Config.step_kernel`` of every run.
 """
 
 from __future__ import annotations
@@ -39,14 +41,16 @@ def tasks(readings, scenarios, seeds):
             for r in readings for s in range(seeds) for n in scenarios]
 
 
-def command(out: Path, reading: str, key: str, seeds: int, quick: bool = False) -> list[str]:
-    sets = [a for kv in READINGS[reading] for a in ("--set", kv)]
+def command(out: Path, reading: str, key: str, seeds: int, quick: bool = False,
+            kernel: str = "auto") -> list[str]:
+    sets = [a for kv in READINGS[reading] + (f"step_kernel={kernel}",) for a in ("--set", kv)]
     return SNOWJAX + ["reproduce", "--out", str(out / reading), "--only", key,
                       "--seeds", str(seeds), "--no-progress"] + sets + (
                           ["--quick"] if quick else [])
 
 
-def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False) -> list[dict]:
+def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False,
+              kernel: str = "auto") -> list[dict]:
     """Run ``todo`` on ``workers`` threads, each driving processes pinned to its own core."""
     q: queue.Queue = queue.Queue()
     for t in todo:
@@ -65,7 +69,7 @@ def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False) ->
             if (out / reading / f"{key}.nc").exists():
                 continue
             # a seed-0 key selects every seed of its row, so seed 0 runs with --seeds 1
-            cmd = command(out, reading, key, 1 if "_seed" not in key else seeds, quick)
+            cmd = command(out, reading, key, 1 if "_seed" not in key else seeds, quick, kernel)
             if pin:
                 cmd = [pin, "-c", str(core)] + cmd
             t0 = time.perf_counter()
@@ -74,7 +78,7 @@ def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False) ->
             wall = time.perf_counter() - t0
             with lock:
                 done.append(dict(reading=reading, job=key, rc=rc, wall_s=round(wall, 1),
-                                 core=core))
+                                 core=core, kernel=kernel))
                 print(f"{time.strftime('%H:%M:%S')} core {core}: {reading} {key} rc={rc} "
                       f"{wall:.0f} s ({len(done)} run, {q.qsize()} queued)", flush=True)
 
@@ -125,6 +129,9 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--summary-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="the small column (a check of the study)")
+    ap.add_argument("--kernel", choices=("auto", "native", "xla"), default="auto",
+                    help="Config.step_kernel of every run (a result of either kernel is the same "
+                         "run, so a study resumes across kernels)")
     a = ap.parse_args(argv)
     readings = [r for r in a.readings.split(",") if r]
     unknown = sorted(set(readings) - set(READINGS))
@@ -136,7 +143,7 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     done = [] if a.summary_only else run_queue(a.out, tasks(readings, scenarios, a.seeds),
-                                               a.seeds, a.workers, a.quick)
+                                               a.seeds, a.workers, a.quick, a.kernel)
     wall = time.perf_counter() - t0
     if done:
         with open(a.out / "runs.jsonl", "a") as f:

@@ -79,15 +79,20 @@ def spec_to_json(spec) -> str:
 
 def same_spec(stored: str | None, spec) -> bool:
     """Whether ``stored`` (a file's ``snowjax_spec`` JSON) is ``spec``, compared as RunSpecs: a
-    file written before an option existed lacks that field, which then takes its default."""
+    file written before an option existed lacks that field, which then takes its default.
+    ``Config.step_kernel`` is not compared: it chooses how a step is computed, not what is
+    simulated, so a result of either kernel is the same run."""
     if stored is None:
         return False
     if stored == spec_to_json(spec):
         return True
     try:
-        return spec_from_json(stored) == spec
+        old = spec_from_json(stored)
     except (ValueError, KeyError, TypeError):
         return False
+    old = dataclasses.replace(old, config=old.config.replace(
+        step_kernel=spec.config.step_kernel))
+    return old == spec
 
 
 def spec_from_json(text: str):

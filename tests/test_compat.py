@@ -52,3 +52,11 @@ def test_a_sweep_from_before_an_option_is_the_same_sweep():
     other = SweepSpec((0.1, 2.0), (1.0,), (0.5,), base=RunSpec(rule="smooth"))
     assert not other.same_as(old)
     assert not SweepSpec((0.1, 1.0), (1.0,), (0.5,), base=RunSpec(rule="exact")).same_as(old)
+
+
+def test_the_step_kernel_is_not_part_of_a_runs_identity():
+    spec = RunSpec(eta_a=2.0, eta_f=0.5, seed=3)
+    native = dataclasses.replace(spec, config=spec.config.replace(step_kernel="native"))
+    assert same_spec(spec_to_json(native), spec) and same_spec(spec_to_json(spec), native)
+    other = dataclasses.replace(native, config=native.config.replace(bond_moment_factor=0.5))
+    assert not same_spec(spec_to_json(other), spec)
