@@ -3,9 +3,10 @@ paper's unstated choices, several packing seeds each, as one work queue over pin
 
 Every task is one ``snowjax reproduce --out OUT/<reading> --only <job> --seeds S --set ...``
 process pinned to one core (``taskset``), so the study resumes where it stopped: a job whose
-``.nc`` is there is skipped. When the queue is empty, each reading's ``table.csv`` is rebuilt
-and ``OUT/readings.md`` / ``readings.csv`` score every reading against the paper
-(:mod:`snowjax.readings`). The last line is one JSON object with the scores.
+``.nc`` holds a finished run is skipped, and an interrupted one resumes from its checkpoint.
+When the queue is empty, each reading's ``table.csv`` is rebuilt, and ``OUT/readings.md`` /
+``readings.csv`` score every reading against the paper (:mod:`snowjax.readings`). The last
+line is one JSON object with the scores.
 
 Usage::
 
@@ -49,12 +50,25 @@ def command(out: Path, reading: str, key: str, seeds: int, quick: bool = False,
                           ["--quick"] if quick else [])
 
 
+def _finished(path: Path) -> bool:
+    """Whether ``path`` holds a finished run (an interrupted one is resumed by its process)."""
+    if not path.exists():
+        return False
+    from snowjax.io import read_dataset
+
+    try:
+        return read_dataset(path).attrs.get("status") in ("complete", "not-steady")
+    except Exception:  # noqa: BLE001 - an unreadable file is redone
+        return False
+
+
 def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False,
               kernel: str = "auto") -> list[dict]:
     """Run ``todo`` on ``workers`` threads, each driving processes pinned to its own core."""
     q: queue.Queue = queue.Queue()
-    for t in todo:
-        q.put(t)
+    for reading, key in todo:  # checked here, on one thread: netCDF reads are not thread-safe
+        if not _finished(out / reading / f"{key}.nc"):
+            q.put((reading, key))
     done: list[dict] = []
     lock = threading.Lock()
     pin = shutil.which("taskset")
@@ -66,8 +80,6 @@ def run_queue(out: Path, todo, seeds: int, workers: int, quick: bool = False,
             except queue.Empty:
                 return
             (out / reading / "logs").mkdir(parents=True, exist_ok=True)
-            if (out / reading / f"{key}.nc").exists():
-                continue
             # a seed-0 key selects every seed of its row, so seed 0 runs with --seeds 1
             cmd = command(out, reading, key, 1 if "_seed" not in key else seeds, quick, kernel)
             if pin:

@@ -79,7 +79,8 @@ def main(argv=None):
 
     runner, _, _ = prepared_runner(a.scenario, "float32", a.steps, 0.5, 0)
     batched = jax.tree_util.tree_map(lambda x: x[None], runner.state)
-    hlo = runner.engine._chunk_fn(a.steps, 1).lower(batched, runner.schedule).compile().as_text()
+    chunk = runner.engine._chunk_fn(a.steps, 1, guard=False)  # what run_chunk runs when clean
+    hlo = chunk.lower(batched, runner.schedule).compile().as_text()
     where = stack_frames(hlo)
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp, create_perfetto_trace=True)

@@ -280,8 +280,8 @@ class BatchEngine:
             return jax.sharding.Mesh(np.array(self.devices), ("batch",))
         return None
 
-    def _chunk_fn(self, n_steps: int, batch: int):
-        key = (n_steps, batch)
+    def _chunk_fn(self, n_steps: int, batch: int, guard: bool = True):
+        key = (n_steps, batch, guard)
         if key in self._chunks:
             return self._chunks[key]
         sim, system = self.sim, self.system
@@ -304,10 +304,11 @@ class BatchEngine:
         def chunk(states, params):
             def body(s, k):
                 new = step(rebuild(s, need_fn(s) & (s.error == 0)), params, k)
-                # a failing member stays at its last good state: before this step's rebuild,
-                # whose remap may have dropped the bonds that the failure broke loose
-                s = _select(new.error == 0, new, s)._replace(error=new.error)
-                return s, None
+                if guard:
+                    # a failing member stays at its last good state: before this step's
+                    # rebuild, whose remap may have dropped the bonds the failure broke loose
+                    new = _select(new.error == 0, new, s)._replace(error=new.error)
+                return new, None
 
             states, _ = jax.lax.scan(body, states, jnp.arange(n_steps, dtype=jnp.int32))
             return states, jax.vmap(obs)(states)
@@ -342,8 +343,15 @@ class BatchEngine:
         batch = int(states.position.shape[0])
         good = states
         while True:
-            new, obs = self._chunk_fn(n_steps, batch)(good, params)
+            # A chunk whose members all start clean runs without the per-step select that
+            # freezes a failing member (a fifth of a step's cost). If a member fails in it,
+            # the chunk is replayed from the same start with the select.
+            clean = not np.any(np.asarray(good.error))
+            new, obs = self._chunk_fn(n_steps, batch, guard=not clean)(good, params)
             err = np.asarray(new.error)
+            if clean and np.any(err):
+                new, obs = self._chunk_fn(n_steps, batch, guard=True)(good, params)
+                err = np.asarray(new.error)
             fresh = (err & ErrorCode.NEIGHBOR_OVERFLOW) & ~(np.asarray(good.error)
                                                              & ErrorCode.NEIGHBOR_OVERFLOW)
             if np.any(fresh) and self.reallocations < max_reallocations:
@@ -391,4 +399,4 @@ def _rebuild_onto(builder, s, template):
     nbrs = builder.rebuild(s.position, template)
     hist, _ = remap_table_history(s.neighbors, s.history, nbrs)
     return s._replace(neighbors=nbrs, history=hist, displacement=jnp.zeros_like(s.displacement),
-                      band=builder.bands(s.position))
+                      criterion=jnp.zeros_like(s.criterion), band=builder.bands(s.position))

@@ -315,6 +315,14 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
         book[k] = new_book(k, new)
         slot_member[m] = k
 
+    def park(m, err):
+        """Slot ``m`` of a failed member, left empty: a copy of a clean live member, so that
+        the next chunks run unguarded (:meth:`BatchEngine.run_chunk`)."""
+        nonlocal states
+        src = [s for s, k in enumerate(slot_member) if k is not None and not err[s]]
+        if src:
+            states = jax.tree_util.tree_map(lambda x: x.at[m].set(x[src[0]]), states)
+
     def finish(m, k, code, status=None):
         b = book.pop(k)
         mem = members[k]
@@ -426,6 +434,8 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                     slot_member[m] = None
                     if refill and queue:
                         join(m, queue.pop(0))
+                    elif err[m]:
+                        park(m, err)
             if not refill and queue and all(k is None for k in slot_member):
                 fill([queue.pop(0) for _ in range(min(slots, len(queue)))])
             if progress is not None:

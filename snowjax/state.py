@@ -64,8 +64,8 @@ class State(NamedTuple):
     :class:`snowjax.table.ContactTable` (``neighbors.idx`` [2, C] its pair-list view);
     displacement [N,2] m since the last rebuild
     (unwrapped); band [N] int32 height band of each disk at the last rebuild; time [] s;
-    step [] int; error [] int32 bit set of :class:`ErrorCode`; criterion [] m, the largest
-    neighbour-list displacement criterion seen since the last check; rebuilds [] int32, the
+    step [] int; error [] int32 bit set of :class:`ErrorCode`; criterion [] m, the
+    neighbour-list displacement criterion of ``displacement``; rebuilds [] int32, the
     number of neighbour-list rebuilds so far.
     """
 

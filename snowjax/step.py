@@ -50,9 +50,7 @@ def kinetic_energy(state: State, system: System):
 def needs_rebuild(state: State, sim: Simulator):
     """[] bool: the neighbour criterion asks for a rebuild before the next step (as ``step_fn``)."""
     cfg = sim.config
-    crit = displacement_criterion(jax.lax.stop_gradient(state.displacement), state.band,
-                                  sim.system.mobile, sim.builder.n_bands)
-    return crit >= (1.0 - cfg.rebuild_safety) * cfg.skin
+    return state.criterion >= (1.0 - cfg.rebuild_safety) * cfg.skin
 
 
 def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -> Simulator:
@@ -67,9 +65,11 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
       pass an unbatched one (``in_axes=None``), or the step runs slower;
       ``rebuild_fn(state) -> State``, a forced neighbour rebuild.
 
-    ``auto_rebuild=False``: ``step_fn`` records the criterion and flags a stale table but never
-    rebuilds; batched drivers (:class:`snowjax.engine.BatchEngine`) decide outside ``vmap``
-    with :func:`needs_rebuild` (docs/NOTES.md §4).
+    ``State.criterion`` is the criterion of ``State.displacement``: each step computes it for
+    the displacement it leaves, and a rebuild zeroes both. ``auto_rebuild=False``: ``step_fn``
+    flags a stale table but never rebuilds; batched drivers
+    (:class:`snowjax.engine.BatchEngine`) decide outside ``vmap`` with :func:`needs_rebuild`
+    (docs/NOTES.md §4).
     """
     if config.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ParameterError(
@@ -84,7 +84,6 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     dtype = jnp.dtype(config.dtype)
     dt = config.dt
     trigger = (1.0 - config.rebuild_safety) * config.skin
-    mobile = system.mobile
 
     def rebuild(state: State, touching_old=None) -> State:
         nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
@@ -94,6 +93,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             neighbors=nbrs,
             history=history,
             displacement=jnp.zeros_like(state.displacement),
+            criterion=jnp.zeros_like(state.criterion),
             band=builder.bands(state.position),
             error=state.error | err.astype(jnp.int32),
             rebuilds=state.rebuilds + 1,
@@ -124,25 +124,21 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
         )
 
     kernel = step_kernel(config, rule)
-    context = _Context(system, config, rule, n_rows, space)
+    context = _Context(system, config, rule, n_rows, space, builder.n_bands)
 
     def step_fn(state: State, schedule, token=None) -> State:
         params = schedule.at(state.time)
-        # the criterion and the list only decide which pairs are looked at: not differentiated
-        # (the sqrt in the criterion has an infinite derivative at zero displacement)
-        crit = displacement_criterion(jax.lax.stop_gradient(state.displacement), state.band,
-                                      mobile, builder.n_bands)
+        crit = state.criterion
         stale = jnp.where(crit >= config.skin, ErrorCode.STALE_NEIGHBORS, 0).astype(jnp.int32)
-        state = state._replace(error=state.error | stale,
-                               criterion=jnp.maximum(state.criterion, crit))
+        state = state._replace(error=state.error | stale)
         if auto_rebuild:
             state = jax.lax.cond(crit >= trigger, rebuild, lambda s: s, state)
 
         if kernel == "native":
-            position, velocity, omega, displacement, history, err = _native_advance(
+            position, velocity, omega, displacement, history, err, crit = _native_advance(
                 state, params, context)
         else:
-            position, velocity, omega, displacement, history, err = _advance(
+            position, velocity, omega, displacement, history, err, crit = _advance(
                 state, params, context, state.step if token is None else token)
         return state._replace(
             position=position,
@@ -150,6 +146,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             angular_velocity=omega,
             history=history,
             displacement=displacement,
+            criterion=crit,
             time=(state.step + 1).astype(dtype) * jnp.asarray(dt, dtype),
             step=state.step + 1,
             error=state.error | err,
@@ -164,6 +161,7 @@ class _Context(NamedTuple):
     rule: object
     n_rows: int
     space: object
+    n_bands: int
 
 
 def step_kernel(config: Config, rule) -> str:
@@ -202,7 +200,7 @@ _WARNED: list = []
 
 def _advance(state: State, params, ctx: _Context, token):
     """Forces, leapfrog update and failure bits of one step (XLA): (position, velocity,
-    omega, displacement, history, error bits [] int32)."""
+    omega, displacement, history, error bits [] int32, criterion of the new displacement)."""
     system, config = ctx.system, ctx.config
     mobile, dt, dtype = system.mobile, config.dt, state.position.dtype
     n, n_rows = state.position.shape[0], ctx.n_rows
@@ -225,8 +223,12 @@ def _advance(state: State, params, ctx: _Context, token):
     # a flowing disk below the ground-disk centres has gone through the ground row
     runaway = runaway | jnp.any(mobile & (position[:, 1] < 0.0))
     err = (jnp.where(bad, ErrorCode.NAN, 0) | jnp.where(runaway, ErrorCode.OVERLAP, 0))
-    return (position, velocity, omega, state.displacement + dx, res.history,
-            err.astype(jnp.int32))
+    displacement = state.displacement + dx
+    # the criterion and the list only decide which pairs are looked at: not differentiated
+    # (the sqrt in the criterion has an infinite derivative at zero displacement)
+    crit = displacement_criterion(jax.lax.stop_gradient(displacement), state.band, mobile,
+                                  ctx.n_bands)
+    return (position, velocity, omega, displacement, res.history, err.astype(jnp.int32), crit)
 
 
 def _gravity(params, dtype):
@@ -238,7 +240,7 @@ def _native_advance(state: State, params, ctx: _Context):
     """:func:`_advance` as one native kernel call (:mod:`snowjax.native`), with the XLA
     step's derivatives."""
     out = _native_differentiable(state, params, ctx)
-    return (*out[:5], out[5].astype(jnp.int32))
+    return (*out[:5], out[5].astype(jnp.int32), jax.lax.stop_gradient(out[6]))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
@@ -257,12 +259,15 @@ def _native_differentiable(state: State, params, ctx: _Context):
     h = state.history
     shapes = [state.position, state.velocity, state.angular_velocity, state.displacement, *h]
     out_types = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in shapes]
-    out_types.append(jax.ShapeDtypeStruct((), jnp.int32))
+    out_types += [jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), dtype)]
     call = jax.ffi.ffi_call(native.TARGET, out_types, vmap_method="sequential")
     out = call(state.position, state.velocity, state.angular_velocity, state.displacement,
                jnp.asarray(system.radius, dtype), jnp.asarray(system.mass, dtype),
                jnp.asarray(system.inertia, dtype), jnp.asarray(system.mobile, jnp.int32),
-               state.neighbors.nbr.astype(jnp.int32), *h, vec, state.step.astype(jnp.int32),
+               state.neighbors.nbr.astype(jnp.int32), state.neighbors.nb_radius.astype(dtype),
+               state.neighbors.nb_mass.astype(dtype), state.neighbors.nb_mobile.astype(bool),
+               *h, vec, state.step.astype(jnp.int32),
+               state.band.astype(jnp.int32),
                dt=np.float64(config.dt), length=np.float64(config.length),
                max_overlap=np.float64(config.max_overlap_ratio),
                moment_factor=np.float64(config.bond_moment_factor),
@@ -272,15 +277,16 @@ def _native_differentiable(state: State, params, ctx: _Context):
                after_breakage=np.int64(config.bond_formation == "after-breakage"),
                interval=np.int64(config.formation_interval),
                rule=np.int64(isinstance(ctx.rule, SmoothRule)),
-               nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP))
-    return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype))
+               nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP),
+               n_bands=np.int64(ctx.n_bands))
+    return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype), out[10])
 
 
 @_native_differentiable.defjvp
 def _native_jvp(ctx: _Context, primals, tangents):
     def xla(state, params):
         out = _advance(state, params, ctx, state.step)
-        return (*out[:5], out[5].astype(state.position.dtype))
+        return (*out[:5], out[5].astype(state.position.dtype), out[6])
 
     return jax.jvp(xla, primals, tangents)
 

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from snowjax import native
+from snowjax.neighbors import displacement_criterion
 from snowjax.params import Config, ParameterError
 from snowjax.rules import ExactRule, SmoothRule
 from snowjax.state import ErrorCode
-from snowjax.step import simulator, step_kernel
+from snowjax.step import needs_rebuild, simulator, step_kernel
 
 from .test_table import _column
 
@@ -83,6 +84,24 @@ def test_failures_set_the_same_error_bits():
             sim = simulator(system, cfg.replace(step_kernel=kernel), ExactRule())
             errs.append(int(jax.jit(sim.step_fn)(sim.init_fn(p, v), params).error))
         assert errs[0] == errs[1] and errs[1] & bit, (errs, bit)
+
+
+def test_the_state_carries_the_criterion_of_its_displacement():
+    # each step leaves the criterion of the displacement it leaves (the kernel computes it in
+    # its own loops); a rebuild zeroes both
+    cfg, system, pos, vel, params = _column()
+    for kernel in ("xla", "native"):
+        sim = simulator(system, cfg.replace(step_kernel=kernel), ExactRule())
+        st = jax.jit(lambda s, sim=sim: jax.lax.fori_loop(
+            0, 300, lambda i, s: sim.step_fn(s, params), s))(sim.init_fn(pos, vel))
+        want = displacement_criterion(st.displacement, st.band, system.mobile,
+                                      sim.builder.n_bands)
+        assert float(want) > 0.0
+        np.testing.assert_allclose(st.criterion, want, rtol=1e-12, err_msg=kernel)
+        assert bool(needs_rebuild(st, sim)) == bool(
+            want >= (1 - cfg.rebuild_safety) * cfg.skin)
+        fresh = sim.rebuild_fn(st)
+        assert float(fresh.criterion) == 0.0 and not bool(needs_rebuild(fresh, sim))
 
 
 def test_derivatives_and_batches_go_through_the_native_step():

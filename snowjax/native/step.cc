@@ -5,6 +5,7 @@
 // ends). It differs from the XLA step only in rounding: the order of the per-disk sums, and
 // reciprocals where the XLA step divides. Loops are branch-free so that GCC vectorises them.
 // tests/test_native.py checks both steps against each other; the layout: docs/PERFORMANCE.md.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -60,39 +61,98 @@ T sigmoid(T x) {
 struct Options {
   double dt, length, max_overlap, moment_factor;
   int64_t ball, bond_dashpot, dp_mode, after_breakage, interval, rule;
-  int64_t nan_bit, overlap_bit;
+  int64_t nan_bit, overlap_bit, n_bands;
 };
 
-template <typename T, bool SMOOTH>
+// Scratch reused across calls (one set per thread and type): no allocation per step.
+template <typename T>
+std::vector<T>& scratch(int which, int64_t size) {
+  thread_local std::vector<T> buffers[21];
+  std::vector<T>& b = buffers[which];
+  if (int64_t(b.size()) < size) b.resize(size);
+  return b;
+}
+
+// snowjax.neighbors.displacement_criterion of the displacement disp [n, 2] [m]: twice the
+// largest mobile-disk displacement relative to its band's mean x displacement, plus the
+// largest jump of that mean between adjacent occupied bands.
+template <typename T>
+T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32_t* band) {
+  std::vector<T>& total = scratch<T>(19, n_bands);
+  std::vector<T>& count = scratch<T>(20, n_bands);
+  std::fill(total.begin(), total.begin() + n_bands, T(0));
+  std::fill(count.begin(), count.begin() + n_bands, T(0));
+  for (int64_t d = 0; d < n; ++d) {
+    total[band[d]] += mob[d] != T(0) ? disp[2 * d] : T(0);
+    count[band[d]] += mob[d];
+  }
+  for (int64_t b = 0; b < n_bands; ++b) total[b] = total[b] / (count[b] > T(1) ? count[b] : T(1));
+  T r2max = T(0), adj = T(0);  // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
+  for (int64_t d = 0; d < n; ++d) {
+    const T rx = disp[2 * d] - total[band[d]], ry = disp[2 * d + 1];
+    const T r2 = rx * rx + ry * ry;
+    r2max = mob[d] != T(0) && r2 > r2max ? r2 : r2max;
+  }
+  const T rmax = std::sqrt(r2max);
+  for (int64_t b = 0; b + 1 < n_bands; ++b) {
+    const T a = std::abs(total[b + 1] - total[b]);
+    adj = count[b] > T(0) && count[b + 1] > T(0) && a > adj ? a : adj;
+  }
+  return T(2) * rmax + adj;
+}
+
+template <typename T, bool SMOOTH, bool BOND_DASHPOT>
 int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, const T* vel,
              const T* omg, const T* disp, const T* rad, const T* mass, const T* inert,
-             const int32_t* mobile, const int32_t* nbr, const T* const* hist, const T* par,
-             int32_t step, T* pos_o, T* vel_o, T* omg_o, T* disp_o, T* const* hist_o) {
+             const int32_t* mobile, const int32_t* nbr, const T* nb_rad, const T* nb_mass,
+             const bool* nb_mob, const T* const* hist, const T* par,
+             int32_t step, const int32_t* band, T* pos_o, T* vel_o, T* omg_o, T* disp_o,
+             T* const* hist_o, T* criterion) {
   const T dt = T(o.dt), L = T(o.length), half = T(0.5), two = T(2), zero = T(0);
   const T floor_ = T(1e-6), eps = T(1e-9), eps2 = T(1e-9 * 1e-9);
   const T E = par[kE], Eb = par[kEb], kappa = par[kKappa], mu_p = par[kMuP], mu_g = par[kMuG];
   const T beta_n = par[kBetaN], beta_s = par[kBetaS], Fa = par[kFa], sigma_b = par[kSigmaB];
   const T tau_b = par[kTauRatio] * sigma_b, w = par[kWidth];
   const T mf = T(o.moment_factor), two_thirds = T(2.0 / 3.0);
-  const T inv_L = T(1) / L, inv_kappa = T(1) / kappa;
+  const T inv_L = T(1) / L, inv_kappa = T(1) / kappa, root_inv_kappa = std::sqrt(inv_kappa);
+  // the smooth rule's divisions by constants as products (within 1 ulp of the XLA step's)
+  const T inv_sigma_b = T(1) / sigma_b, inv_tau_b = T(1) / tau_b, inv_Fa = T(1) / Fa;
+  const T inv_w = T(1) / w;
   const bool form_now = o.interval <= 1 || (step % o.interval) == 0;
-  const bool ball = o.ball != 0, bond_dashpot = o.bond_dashpot != 0;
+  const bool ball = o.ball != 0, bond_dashpot = BOND_DASHPOT;
   const bool clamp_fn = o.dp_mode == 1 || o.dp_mode == 3;
   const bool no_slip_damp = o.dp_mode == 2 || o.dp_mode == 3;
   const bool after_breakage = o.after_breakage != 0;
-  std::vector<T> fx_sum(n, zero), fy_sum(n, zero), t_sum(n, zero);
-  std::vector<T> FX(R), FY(R), TA(R);
+  T* fx_sum = scratch<T>(0, n).data();
+  T* fy_sum = scratch<T>(1, n).data();
+  T* t_sum = scratch<T>(2, n).data();
+  T* FX = scratch<T>(3, R).data();
+  T* FY = scratch<T>(4, R).data();
+  T* TA = scratch<T>(5, R).data();
   // per-disk columns (structure of arrays), and column k's other ends gathered contiguously
-  std::vector<T> X(n), Y(n), VX(n), VY(n), MOB(n);
+  T* X = scratch<T>(6, n).data();
+  T* Y = scratch<T>(7, n).data();
+  T* VX = scratch<T>(8, n).data();
+  T* VY = scratch<T>(9, n).data();
+  T* MOB = scratch<T>(10, n).data();
   for (int64_t d = 0; d < n; ++d) {
     X[d] = pos[2 * d]; Y[d] = pos[2 * d + 1]; VX[d] = vel[2 * d]; VY[d] = vel[2 * d + 1];
     MOB[d] = mobile[d] != 0 ? T(1) : zero;
+    fx_sum[d] = zero; fy_sum[d] = zero; t_sum[d] = zero;
   }
-  std::vector<T> OX(R), OY(R), OVX(R), OVY(R), OW(R), ORAD(R), OMASS(R), OMOB(R);
+  T* OX = scratch<T>(11, R).data();
+  T* OY = scratch<T>(12, R).data();
+  T* OVX = scratch<T>(13, R).data();
+  T* OVY = scratch<T>(14, R).data();
+  T* OW = scratch<T>(15, R).data();
+  T* OMOB = scratch<T>(16, R).data();
   T max_ratio = zero;
   const int32_t R32 = int32_t(R), n32 = int32_t(n);
   for (int64_t k = 0; k < K; ++k) {
     const int32_t* nb = nbr + k * R;
+    const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
+    const T* OMASS = nb_mass + k * R;
+    const bool* omob = nb_mob + k * R;
     const T* h_shear = hist[0] + k * R;
     const T* h_bond = hist[1] + k * R;
     const T* h_bn = hist[2] + k * R;
@@ -103,17 +163,17 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
     T* o_bn = hist_o[2] + k * R;
     T* o_bs = hist_o[3] + k * R;
     T* o_bm = hist_o[4] + k * R;
-    for (int32_t i = 0; i < R32; ++i) {  // pass 0: gather the other ends
-      const int32_t j = nb[i] < n32 ? nb[i] : n32 - 1;
+    for (int32_t i = 0; i < R32; ++i) {  // pass 0: gather the other ends (padding: n)
+      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
       OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
-      ORAD[i] = rad[j]; OMASS[i] = mass[j]; OMOB[i] = MOB[j];
+      OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
     }
     // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
 #pragma omp simd reduction(max : max_ratio)
     for (int32_t i = 0; i < R32; ++i) {
       // indices as T (exact below 2^24 disks), so that every mask has the width of T
       const T fj = T(nb[i]);
-      const bool valid = fj < T(n32);
+      const bool valid = (fj < T(n32)) & (fj >= zero);
       const bool first = T(i) < fj;  // canonical order: the lower index is end a
       // both ends' values loaded first, then ordered (a select of loaded values vectorises,
       // a select of addresses would be a gather)
@@ -162,7 +222,8 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
       const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
       const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
       const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
-      const T fn_damp = -(two * beta_n * std::sqrt(m_c * k_n_damp)) * v_n;
+      const T root_n = std::sqrt(m_c * k_n_damp);
+      const T fn_damp = -(two * beta_n * root_n) * v_n;
       T fn = touching ? fn_spring + fn_damp : zero;
       fn = clamp_fn & (fn < zero) ? zero : fn;
       const T mu = ground ? mu_g : mu_p;
@@ -172,7 +233,9 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
       const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
       const T fs_spring = touching ? capped : zero;
       const bool sliding = slip & touching;
-      T fs_damp = -(two * beta_s * std::sqrt(m_c * k_s_damp)) * v_t;
+      // sqrt(m_c k_s) = sqrt(m_c k_n / kappa) without a second root unless bonds add stiffness
+      const T root_s = bond_dashpot ? std::sqrt(m_c * k_s_damp) : root_n * root_inv_kappa;
+      T fs_damp = -(two * beta_s * root_s) * v_t;
       fs_damp = no_slip_damp & sliding ? zero : fs_damp;
       const T fs = touching ? fs_spring + fs_damp : zero;
       // --- parallel bond
@@ -186,8 +249,9 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
       const T cf = std::sqrt(fn * fn + fs * fs);
       T surv, form;
       if constexpr (SMOOTH) {
-        surv = sigmoid((T(1) - sigma / sigma_b) / w) * sigmoid((T(1) - tau / tau_b) / w);
-        form = sigmoid((cf / Fa - T(1)) / w);
+        surv = sigmoid((T(1) - sigma * inv_sigma_b) * inv_w) *
+               sigmoid((T(1) - tau * inv_tau_b) * inv_w);
+        form = sigmoid((cf * inv_Fa - T(1)) * inv_w);
       } else {
         surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
         form = cf > Fa ? T(1) : zero;
@@ -224,7 +288,7 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
     }
     // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
     for (int32_t i = 0; i < R32; ++i) {
-      const int32_t j = nb[i] < n32 ? nb[i] : n32 - 1;
+      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
       fx_sum[j] += FX[i]; fy_sum[j] += FY[i]; t_sum[j] += TA[i];
     }
   }
@@ -257,41 +321,54 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   int32_t err = 0;
   if (bad > zero) err |= int32_t(o.nan_bit);
   if (max_ratio > T(o.max_overlap) || below > zero) err |= int32_t(o.overlap_bit);
+  criterion[0] = Criterion<T>(n, o.n_bands, disp_o, MOB, band);
   return err;
 }
 
 ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     ffi::AnyBuffer disp, ffi::AnyBuffer rad, ffi::AnyBuffer mass,
                     ffi::AnyBuffer inert, ffi::Buffer<ffi::S32> mobile,
-                    ffi::Buffer<ffi::S32> nbr, ffi::AnyBuffer h0, ffi::AnyBuffer h1,
+                    ffi::Buffer<ffi::S32> nbr, ffi::AnyBuffer nb_rad, ffi::AnyBuffer nb_mass,
+                    ffi::Buffer<ffi::PRED> nb_mob, ffi::AnyBuffer h0, ffi::AnyBuffer h1,
                     ffi::AnyBuffer h2, ffi::AnyBuffer h3, ffi::AnyBuffer h4, ffi::AnyBuffer par,
-                    ffi::Buffer<ffi::S32> step, ffi::Result<ffi::AnyBuffer> pos_o,
+                    ffi::Buffer<ffi::S32> step, ffi::Buffer<ffi::S32> band,
+                    ffi::Result<ffi::AnyBuffer> pos_o,
                     ffi::Result<ffi::AnyBuffer> vel_o, ffi::Result<ffi::AnyBuffer> omg_o,
                     ffi::Result<ffi::AnyBuffer> disp_o, ffi::Result<ffi::AnyBuffer> g0,
                     ffi::Result<ffi::AnyBuffer> g1, ffi::Result<ffi::AnyBuffer> g2,
                     ffi::Result<ffi::AnyBuffer> g3, ffi::Result<ffi::AnyBuffer> g4,
-                    ffi::Result<ffi::Buffer<ffi::S32>> err, double dt, double length,
+                    ffi::Result<ffi::Buffer<ffi::S32>> err, ffi::Result<ffi::AnyBuffer> crit,
+                    double dt, double length,
                     double max_overlap, double moment_factor, int64_t ball, int64_t bond_dashpot,
                     int64_t dp_mode, int64_t after_breakage, int64_t interval, int64_t rule,
-                    int64_t nan_bit, int64_t overlap_bit) {
+                    int64_t nan_bit, int64_t overlap_bit, int64_t n_bands) {
   const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
-                  after_breakage, interval, rule, nan_bit, overlap_bit};
+                  after_breakage, interval, rule, nan_bit, overlap_bit, n_bands};
   auto dims = nbr.dimensions();
   if (dims.size() != 2) return ffi::Error::InvalidArgument("nbr must be [K, R]");
   if (par.element_count() != kNP) return ffi::Error::InvalidArgument("params vector size");
+  if (n_bands < 1) return ffi::Error::InvalidArgument("n_bands must be positive");
+  if (nb_rad.element_count() != nbr.element_count() ||
+      nb_mass.element_count() != nbr.element_count() ||
+      nb_mob.element_count() != nbr.element_count() || h0.element_count() != nbr.element_count())
+    return ffi::Error::InvalidArgument("the table's [K, R] arrays differ in size");
   auto run = [&](auto zero) {  // the same call for T = float and T = double
     using T = decltype(zero);
     const T* hist[5] = {h0.typed_data<T>(), h1.typed_data<T>(), h2.typed_data<T>(),
                         h3.typed_data<T>(), h4.typed_data<T>()};
     T* hist_o[5] = {g0->typed_data<T>(), g1->typed_data<T>(), g2->typed_data<T>(),
                     g3->typed_data<T>(), g4->typed_data<T>()};
-    auto step_fn = o.rule == 0 ? Step<T, false> : Step<T, true>;
+    // the rule and the bonded dashpot as template arguments: no select computes both sides
+    auto step_fn = o.rule == 0 ? (o.bond_dashpot ? Step<T, false, true> : Step<T, false, false>)
+                               : (o.bond_dashpot ? Step<T, true, true> : Step<T, true, false>);
     err->typed_data()[0] = step_fn(
         o, rad.element_count(), dims[0], dims[1], pos.typed_data<T>(), vel.typed_data<T>(),
         omg.typed_data<T>(), disp.typed_data<T>(), rad.typed_data<T>(), mass.typed_data<T>(),
-        inert.typed_data<T>(), mobile.typed_data(), nbr.typed_data(), hist,
-        par.typed_data<T>(), step.typed_data()[0], pos_o->typed_data<T>(),
-        vel_o->typed_data<T>(), omg_o->typed_data<T>(), disp_o->typed_data<T>(), hist_o);
+        inert.typed_data<T>(), mobile.typed_data(), nbr.typed_data(), nb_rad.typed_data<T>(),
+        nb_mass.typed_data<T>(), nb_mob.typed_data(), hist,
+        par.typed_data<T>(), step.typed_data()[0], band.typed_data(), pos_o->typed_data<T>(),
+        vel_o->typed_data<T>(), omg_o->typed_data<T>(), disp_o->typed_data<T>(), hist_o,
+        crit->typed_data<T>());
     return ffi::Error::Success();
   };
   switch (pos.element_type()) {
@@ -318,6 +395,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Arg<ffi::AnyBuffer>()  // inertia
         .Arg<ffi::Buffer<ffi::S32>>()  // mobile
         .Arg<ffi::Buffer<ffi::S32>>()  // nbr [K, R]
+        .Arg<ffi::AnyBuffer>()  // nb_radius [K, R]
+        .Arg<ffi::AnyBuffer>()  // nb_mass [K, R]
+        .Arg<ffi::Buffer<ffi::PRED>>()  // nb_mobile [K, R]
         .Arg<ffi::AnyBuffer>()  // history: shear
         .Arg<ffi::AnyBuffer>()  // bond
         .Arg<ffi::AnyBuffer>()  // bond_normal
@@ -325,6 +405,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Arg<ffi::AnyBuffer>()  // bond_moment
         .Arg<ffi::AnyBuffer>()  // params vector
         .Arg<ffi::Buffer<ffi::S32>>()  // step
+        .Arg<ffi::Buffer<ffi::S32>>()  // band [N]
         .Ret<ffi::AnyBuffer>()
         .Ret<ffi::AnyBuffer>()
         .Ret<ffi::AnyBuffer>()
@@ -334,7 +415,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Ret<ffi::AnyBuffer>()
         .Ret<ffi::AnyBuffer>()
         .Ret<ffi::AnyBuffer>()
-        .Ret<ffi::Buffer<ffi::S32>>()
+        .Ret<ffi::Buffer<ffi::S32>>()  // error bits
+        .Ret<ffi::AnyBuffer>()  // criterion of the new displacement [m]
         .Attr<double>("dt")
         .Attr<double>("length")
         .Attr<double>("max_overlap")
@@ -346,4 +428,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<int64_t>("interval")
         .Attr<int64_t>("rule")
         .Attr<int64_t>("nan_bit")
-        .Attr<int64_t>("overlap_bit"));
+        .Attr<int64_t>("overlap_bit")
+        .Attr<int64_t>("n_bands"));
