@@ -132,9 +132,10 @@ class Config:
         broke); formation_interval: check formation every N steps (1: every step);
       bond_moment_factor: PFC's moment contribution factor in sigma, in [0, 1];
       bonded_dashpot: "linear" (k_n, k_s: PFC) or "linear+bond" (plus b kb_n A_b, b kb_s A_b).
-      step_kernel: "xla" (default), "auto" (the native kernel, :mod:`snowjax.native`, where
-        it builds, else XLA) or "native"; the same arithmetic to round-off, derivatives
-        always from XLA.
+      step_kernel: "auto" (default: the native kernel, :mod:`snowjax.native`, where it
+        builds, else XLA with a warning), "native" or "xla"; the same arithmetic to
+        round-off (in fp32, another realization of a chaotic flow), derivatives always from
+        XLA.
     """
 
     length: float = 3.2
@@ -159,7 +160,7 @@ class Config:
     bond_moment_factor: float = 1.0
     bonded_dashpot: str = "linear"
     time_step: str = "fixed"
-    step_kernel: str = "xla"
+    step_kernel: str = "auto"
 
     def __post_init__(self):
         def positive(name):

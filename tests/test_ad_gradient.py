@@ -22,7 +22,11 @@ from snowjax.cli import app, small_fit_settings
 def flow():
     """A small fp64 column flowed 0.3 s at (1, 1, 0.5) (smooth rule): its Evaluator, u, state."""
     base, spec = small_fit_settings()
-    base = dataclasses.replace(base, config=base.config.replace(dtype="float64"))
+    # the XLA step: its tangent is the one every kernel uses (snowjax.step._native_jvp), and a
+    # finite difference must difference the function that is differentiated. The native
+    # step's primal differs by round-off that the window amplifies (3.8e-5 relative here).
+    base = dataclasses.replace(base, config=base.config.replace(dtype="float64",
+                                                                step_kernel="xla"))
     ev = Evaluator(load_default("front"), base, spec)
     u = to_unconstrained(np.array([[1.0, 1.0, 0.5]]))
     losses, _, states, err = ev(u, None, 0.3)

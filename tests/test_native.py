@@ -141,8 +141,8 @@ def test_step_kernel_choices_are_checked():
     assert step_kernel(Config(step_kernel="auto"), OtherRule()) == "xla"
     with pytest.raises(ParameterError, match="knows the exact and smooth rules only"):
         step_kernel(Config(step_kernel="native"), OtherRule())
-    assert step_kernel(Config(), ExactRule()) == "xla"  # the default
-    assert step_kernel(Config(step_kernel="auto"), ExactRule()) == "native"
+    assert step_kernel(Config(), ExactRule()) == "native"  # the default: auto
+    assert step_kernel(Config(step_kernel="xla"), ExactRule()) == "xla"
 
 
 def test_a_failed_build_falls_back_to_xla_with_a_warning(monkeypatch):

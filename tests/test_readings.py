@@ -170,8 +170,11 @@ def test_the_measured_sigma_loop_converges_on_a_small_column():
     from snowjax.sigma_loop import calibrate_sigma
 
     spec = quick_spec(RunSpec(eta_a=2.2, eta_f=0.9, ground_friction=0.5))
+    # the realization the history above was measured on (fp32, XLA step): whether a 1 s flow's
+    # pressure settles within 5 % in 5 runs depends on the realization
     spec = dataclasses.replace(spec, t_min=1.0, t_max=1.0, record_duration=0.5,
-                               steady_window=0.5)
+                               steady_window=0.5,
+                               config=spec.config.replace(step_kernel="xla"))
     cal = calibrate_sigma(spec, tolerance=0.05, max_runs=5, log=lambda s: None)
     assert cal.converged and 2 <= len(cal.history) <= 5
     used = [u for u, _ in cal.history]
