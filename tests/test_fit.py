@@ -230,8 +230,8 @@ def twin(tmp_path_factory):
     # One fp32 realization (seed 0 on the XLA step): the twins' claims were checked on it.
     # Other realizations fail a twin on either kernel (2026-12-18: on the XLA step, seeds 1
     # and 2 fail the mu_g twin, 0.40 +- 0.18 and 0.41 +- 0.11; on the native step, seed 1
-    # fails the three-parameter twin; docs/PERFORMANCE.md), so the kernel is part of the
-    # fixture, like the seed.
+    # fails the three-parameter twin; benchmarks/twin_seeds.py, docs/PERFORMANCE.md), so the
+    # kernel is part of the fixture, like the seed.
     base = dataclasses.replace(base, config=base.config.replace(dtype="float32",
                                                                 step_kernel="xla"))
     spec = dataclasses.replace(spec, starts=((0.5, 2.0, 0.55), (2.0, 0.5, 0.4)), floor_m_s=0.1,
