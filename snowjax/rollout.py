@@ -318,10 +318,11 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
     def park(m, err):
         """Slot ``m`` of a failed member, left empty: a copy of a clean live member, so that
         the next chunks run unguarded (:meth:`BatchEngine.run_chunk`)."""
-        nonlocal states
+        nonlocal states, params
         src = [s for s, k in enumerate(slot_member) if k is not None and not err[s]]
-        if src:
-            states = jax.tree_util.tree_map(lambda x: x.at[m].set(x[src[0]]), states)
+        if src:  # its state and its parameters: the failed member's would fail again
+            states, params = (jax.tree_util.tree_map(lambda x: x.at[m].set(x[src[0]]), t)
+                              for t in (states, params))
 
     def finish(m, k, code, status=None):
         b = book.pop(k)

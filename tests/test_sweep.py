@@ -70,6 +70,30 @@ def column():
     return lattice_column(CFG)
 
 
+def test_a_failed_members_slot_is_parked_so_later_chunks_run_without_the_select(column):
+    # run_chunk replays a chunk in which a member fails with the per-member select; the
+    # rollout then gives the emptied slot a clean member's copy, so the next chunks run
+    # without the select and the healthy members still finish
+    engine = BatchEngine(column, BASE)
+    params = engine.params([0.3, 0.3], [1.0, 1.0], [0.5, 0.5])
+    bad = params._replace(youngs_modulus=jnp.asarray([params.youngs_modulus[0], 1e11]))
+    guards = []
+    real = engine._chunk_fn
+
+    def spy(n_steps, batch, guard=True):
+        guards.append(guard)
+        return real(n_steps, batch, guard)
+
+    engine._chunk_fn = spy
+    specs = [dataclasses.replace(BASE, eta_a=0.3, eta_f=1.0, ground_friction=0.5)] * 2
+    res = rollout(engine, [Member(sp, jax.tree_util.tree_map(lambda v, k=k: v[k], bad),
+                                  reset_clock=True) for k, sp in enumerate(specs)],
+                  Protocol.of(BASE), slots=2, refill=False)
+    assert res[1].status.startswith("failed") and not res[0].status.startswith("failed")
+    # the failing chunk: unguarded, then replayed guarded; every later chunk unguarded
+    assert guards[:2] == [False, True] and len(guards) > 2 and not any(guards[2:]), guards
+
+
 def test_batch_equals_one_by_one_and_a_failing_member_is_isolated(column):
     engine = BatchEngine(column, BASE)
     good = engine.params([0.3, 3.0], [1.0, 0.3], [0.5, 0.3])
