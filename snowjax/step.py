@@ -25,7 +25,7 @@ from .neighbors import displacement_criterion
 from .params import Config, ParameterError
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
-from .table import TableBuilder, remap_table_history, table_builder
+from .table import TableBuilder, native_rebuild, remap_table_history, table_builder
 
 __all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild", "step_kernel"]
 
@@ -85,9 +85,16 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     dt = config.dt
     trigger = (1.0 - config.rebuild_safety) * config.skin
 
+    kernel = step_kernel(config, rule)
+
     def rebuild(state: State, touching_old=None) -> State:
-        nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
-        history, err = remap_table_history(state.neighbors, state.history, nbrs, touching_old)
+        if kernel == "native" and touching_old is None:  # the same table, in one native call
+            nbrs, history, err = native_rebuild(builder, state.position, state.neighbors,
+                                                state.history)
+        else:
+            nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
+            history, err = remap_table_history(state.neighbors, state.history, nbrs,
+                                               touching_old)
         err = err | jnp.where(nbrs.did_buffer_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0)
         return state._replace(
             neighbors=nbrs,
@@ -123,7 +130,6 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             rebuilds=jnp.zeros((), jnp.int32),
         )
 
-    kernel = step_kernel(config, rule)
     context = _Context(system, config, rule, n_rows, space, builder.n_bands)
 
     def step_fn(state: State, schedule, token=None) -> State:
@@ -260,7 +266,12 @@ def _native_differentiable(state: State, params, ctx: _Context):
     shapes = [state.position, state.velocity, state.angular_velocity, state.displacement, *h]
     out_types = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in shapes]
     out_types += [jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), dtype)]
-    call = jax.ffi.ffi_call(native.TARGET, out_types, vmap_method="sequential")
+    # The state's arrays are updated in place (the kernel reads each slot and disk before it
+    # writes it), so a loop carries them without a copy per step. Under vmap every input gets
+    # the batch axes and the kernel runs the members one after the other.
+    alias = {0: 0, 1: 1, 2: 2, 3: 3, 12: 4, 13: 5, 14: 6, 15: 7, 16: 8}
+    call = jax.ffi.ffi_call(native.TARGET, out_types, vmap_method="broadcast_all",
+                            input_output_aliases=alias)
     out = call(state.position, state.velocity, state.angular_velocity, state.displacement,
                jnp.asarray(system.radius, dtype), jnp.asarray(system.mass, dtype),
                jnp.asarray(system.inertia, dtype), jnp.asarray(system.mobile, jnp.int32),

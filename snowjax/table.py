@@ -24,7 +24,7 @@ from .params import Config
 from .state import ContactHistory, ErrorCode
 
 __all__ = ["ContactTable", "TableBuilder", "table_builder", "remap_table_history",
-           "MIN_ROW_CAPACITY"]
+           "native_rebuild", "MIN_ROW_CAPACITY"]
 
 MIN_ROW_CAPACITY = 3
 """Fewest slots per row (owned and reverse) on allocation: a dilute start may cluster later."""
@@ -264,3 +264,39 @@ def remap_table_history(old: ContactTable, history: ContactHistory, new: Contact
     if touching_old is not None:
         err = err | jnp.where(jnp.any(~kept & touching_old), ErrorCode.CONTACT_LOST, 0)
     return new_history, err.astype(jnp.int32)
+
+
+def native_rebuild(b: TableBuilder, position, table: ContactTable, history: ContactHistory):
+    """:meth:`TableBuilder.rebuild` and :func:`remap_table_history` as one native call
+    (:mod:`snowjax.native`, which must be available): the same table and history, bit for bit.
+
+    Returns (table with the capacities of ``table``, history on it, error bits). The history
+    is gathered in JAX from the call's slot map, so its derivatives flow as through
+    :func:`remap_table_history`.
+    """
+    from . import native
+
+    n, dtype = b.n_total, position.dtype
+    k, r = table.nbr.shape[-2:]
+    kr = table.reverse_capacity
+    i32 = jnp.int32
+    types = [jax.ShapeDtypeStruct((k, r), i32), jax.ShapeDtypeStruct((k, r), dtype),
+             jax.ShapeDtypeStruct((k, r), dtype), jax.ShapeDtypeStruct((k, r), bool),
+             jax.ShapeDtypeStruct((kr, r), i32), jax.ShapeDtypeStruct((kr, r), i32),
+             jax.ShapeDtypeStruct((), bool), jax.ShapeDtypeStruct((k, r), i32),
+             jax.ShapeDtypeStruct((), i32)]
+    call = jax.ffi.ffi_call(native.REBUILD_TARGET, types, vmap_method="sequential")
+    cfg = b.config
+    nbr, nb_radius, nb_mass, nb_mobile, rev_slot, rev_row, over, src, err = call(
+        jax.lax.stop_gradient(position), jnp.asarray(b.radius, dtype),
+        jnp.asarray(b.mass, dtype), jnp.asarray(b.mobile, i32), table.nbr.astype(i32),
+        jax.lax.stop_gradient(history.bond).astype(dtype),
+        n_cx=np.int64(b.n_cx), n_cy=np.int64(b.n_cy), cap=np.int64(table.cell_capacity),
+        cell_x=np.float64(b.cell_x), cell_y=np.float64(b.cell_y),
+        y_offset=np.float64(b.y_offset), length=np.float64(cfg.length),
+        skin=np.float64(cfg.skin), bond_lost_bit=np.int64(ErrorCode.BOND_LOST))
+    new = ContactTable(nbr, nb_radius, nb_mass, nb_mobile, rev_slot, rev_row, over, n,
+                       table.cell_capacity)
+    found, flat = src >= 0, jnp.maximum(src, 0)
+    moved = ContactHistory(*(jnp.where(found, h.reshape(-1)[flat], 0.0) for h in history))
+    return new, moved, err

@@ -154,3 +154,80 @@ def test_a_failed_build_falls_back_to_xla_with_a_warning(monkeypatch):
         assert step_kernel(Config(step_kernel="auto"), ExactRule()) == "xla"
     with pytest.raises(ParameterError, match="no g"):
         step_kernel(Config(step_kernel="native"), ExactRule())
+
+
+@pytest.mark.parametrize("length", [0.96, 0.24, 0.16], ids=["8-cells", "2-cells", "1-cell"])
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_the_native_rebuild_equals_the_xla_build_and_remap_bit_for_bit(length, dtype):
+    # Random disks in a box (the build does not care about overlaps), random bonds, then
+    # moves of up to three skins and a squeeze, so that pairs enter, leave and change owner,
+    # bonded pairs are lost and rows overflow: every table field, the carried history and the
+    # error bits must be those of TableBuilder.rebuild + remap_table_history exactly.
+    from snowjax.system import make_system
+    from snowjax.table import native_rebuild, remap_table_history
+
+    rng = np.random.default_rng(7)
+    cfg = Config(length=length, height=0.6, dtype=dtype)
+    n_flow = int(60 * length / 0.96) + 12
+    ground = np.stack([(np.arange(cfg.n_ground) + 0.5) * 2 * cfg.ground_radius,
+                       np.zeros(cfg.n_ground)], -1)
+    flow = np.stack([rng.uniform(0, length, n_flow), rng.uniform(0.05, 0.5, n_flow)], -1)
+    radius = np.concatenate([rng.uniform(0.034, 0.046, n_flow), np.full(cfg.n_ground, 0.04)])
+    system = make_system(radius, np.arange(radius.size) < n_flow, cfg)
+    sim = simulator(system, cfg.replace(step_kernel="xla"), ExactRule())
+    dt = jnp.dtype(dtype)
+    st = sim.init_fn(jnp.asarray(np.concatenate([flow, ground]), dt),
+                     jnp.zeros((radius.size, 2), dt))
+    valid = np.asarray(st.neighbors.nbr) < radius.size
+    history = st.history._replace(**{
+        f: jnp.asarray(np.where(valid, rng.normal(size=valid.shape), 0.0), dt)
+        for f in ("shear", "bond_normal", "bond_shear", "bond_moment")},
+        bond=jnp.asarray(valid & (rng.uniform(size=valid.shape) < 0.5), dt))
+    st = st._replace(history=history)
+    b = sim.builder
+    xla = jax.jit(lambda s: (lambda t: (t, *remap_table_history(s.neighbors, s.history, t)))(
+        b.rebuild(s.position, s.neighbors)))
+    nat = jax.jit(lambda s: native_rebuild(b, s.position, s.neighbors, s.history))
+    lost = overflow = 0
+    squeeze = jnp.asarray(np.where(np.arange(radius.size)[:, None] < n_flow, [1.0, 0.3], 1.0),
+                          dt)
+    for scale in (0.0, 0.01, 0.03, 0.07, None):  # None: squeezed, so that rows overflow
+        moved = (st.position * squeeze if scale is None else
+                 st.position + jnp.asarray(rng.uniform(-scale, scale, st.position.shape), dt))
+        s = st._replace(position=moved.at[:, 0].set(jnp.mod(moved[:, 0], length)))
+        (ta, ha, ea), (tb, hb, eb) = xla(s), nat(s)
+        for f in ("nbr", "nb_radius", "nb_mass", "nb_mobile", "rev_slot", "rev_row",
+                  "did_buffer_overflow"):
+            np.testing.assert_array_equal(getattr(tb, f), getattr(ta, f), err_msg=f)
+        for x, y, f in zip(ha, hb, ha._fields, strict=True):
+            np.testing.assert_array_equal(y, x, err_msg=f)
+        assert int(ea) == int(eb)
+        lost += int(ea) == ErrorCode.BOND_LOST
+        overflow += bool(ta.did_buffer_overflow)
+    assert lost >= 1 and overflow >= 1  # both outcomes were exercised
+
+
+def test_a_batch_steps_each_member_as_alone_through_the_in_place_kernel():
+    # the kernel runs the members of a batch one after the other and updates the state in
+    # place; a batch with a shared (unbatched) state and one with batched states must both
+    # equal the members stepped alone, and the inputs must stay intact
+    cfg, system, pos, vel, params = _column()
+    sim = simulator(system, cfg.replace(step_kernel="native"), ExactRule())
+    st = sim.init_fn(pos, vel)
+    before = np.asarray(st.position).copy()
+    mus = jnp.array([0.2, 0.6, 0.9], F64)
+    shared = jax.jit(jax.vmap(lambda m: sim.step_fn(st, params._replace(ground_friction=m))))(mus)
+    states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), st)
+    run = jax.jit(jax.vmap(lambda s, m: jax.lax.fori_loop(
+        0, 200, lambda i, s: sim.step_fn(s, params._replace(ground_friction=m)), s)))
+    batched = run(states, mus)
+    np.testing.assert_array_equal(st.position, before)
+    for k, m in enumerate(mus):
+        p = params._replace(ground_friction=m)
+        one = jax.jit(sim.step_fn)(st, p)
+        np.testing.assert_array_equal(shared.velocity[k], one.velocity)
+        alone = jax.jit(lambda s, p=p: jax.lax.fori_loop(
+            0, 200, lambda i, s: sim.step_fn(s, p), s))(st)
+        np.testing.assert_array_equal(batched.velocity[k], alone.velocity)
+        np.testing.assert_array_equal(batched.history.shear[k], alone.history.shear)
+    assert not np.array_equal(batched.velocity[0], batched.velocity[2])

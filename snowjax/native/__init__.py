@@ -1,12 +1,14 @@
-"""A native CPU kernel for the table step: one XLA FFI custom call per step.
+"""Native CPU kernels for the table step and its rebuild: one XLA FFI custom call each.
 
 ``step.cc`` is the pair law and the leapfrog update of :mod:`snowjax.step` written as one C++
 loop over the table's owned slots, so a step is one kernel instead of about a hundred small
-XLA ones. It is compiled on first use with the system's C++ compiler (``$CXX``, else ``g++``)
-into ``$SNOWJAX_CACHE`` (default ``~/.cache/snowjax``), keyed by the source, the compiler and
-the CPU, and registered with ``jax.ffi``. :func:`available` says whether that worked, and
-:func:`build_error` why not. ``Config.step_kernel`` chooses the kernel; derivatives always
-come from the XLA step (``snowjax.step``). Measurements: docs/PERFORMANCE.md.
+XLA ones. ``rebuild.cc`` is :func:`snowjax.table.native_rebuild`: the table build and the
+history map of a rebuild in one call. Both are compiled on first use with the system's C++
+compiler (``$CXX``, else ``g++``) into ``$SNOWJAX_CACHE`` (default ``~/.cache/snowjax``),
+keyed by the sources, the compiler and the CPU, and registered with ``jax.ffi``.
+:func:`available` says whether that worked, and :func:`build_error` why not.
+``Config.step_kernel`` chooses the kernel; derivatives always come from the XLA step
+(``snowjax.step``). Measurements: docs/PERFORMANCE.md.
 
 Example::
 
@@ -25,17 +27,21 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["PARAM_FIELDS", "TARGET", "available", "build_error", "library_path"]
+__all__ = ["PARAM_FIELDS", "REBUILD_TARGET", "TARGET", "available", "build_error",
+           "library_path"]
 
 TARGET = "snowjax_step"
 """The FFI target name of the step kernel."""
+
+REBUILD_TARGET = "snowjax_rebuild"
+"""The FFI target name of the table rebuild."""
 
 PARAM_FIELDS = ("youngs_modulus", "bond_youngs_modulus", "stiffness_ratio", "friction",
                 "ground_friction", "damping_normal", "damping_shear", "bond_force",
                 "bond_strength", "shear_strength_ratio", "gravity_x", "gravity_y", "width")
 """Order of the kernel's parameter vector (``enum P`` in step.cc)."""
 
-_SOURCE = Path(__file__).with_name("step.cc")
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("step.cc", "rebuild.cc"))
 # no FMA contraction (XLA's CPU step has none); no trapping math and OpenMP SIMD so that the
 # branch-free loops vectorise; values as in IEEE arithmetic otherwise (no -ffast-math)
 _FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
@@ -58,13 +64,13 @@ def _cpu() -> str:
 
 
 def library_path() -> Path:
-    """Where the compiled kernel for this source, compiler and CPU lives."""
+    """Where the compiled kernels for these sources, compiler and CPU lives."""
     import jax
 
     cxx = _compiler() or "none"
     key = hashlib.sha256(b"\0".join([
-        _SOURCE.read_bytes(), cxx.encode(), " ".join(_FLAGS).encode(), _cpu().encode(),
-        jax.__version__.encode()])).hexdigest()[:16]
+        *(f.read_bytes() for f in _SOURCES), cxx.encode(), " ".join(_FLAGS).encode(),
+        _cpu().encode(), jax.__version__.encode()])).hexdigest()[:16]
     root = Path(os.environ.get("SNOWJAX_CACHE", Path.home() / ".cache" / "snowjax"))
     return root / "native" / key / "libsnowjax_step.so"
 
@@ -78,7 +84,7 @@ def _build(lib: Path) -> None:
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=lib.parent, suffix=".so", delete=False) as tmp:
         out = Path(tmp.name)
-    cmd = [cxx, *_FLAGS, "-w", "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", str(out)]
+    cmd = [cxx, *_FLAGS, "-w", "-I", jax.ffi.include_dir(), *map(str, _SOURCES), "-o", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         out.unlink(missing_ok=True)
@@ -87,7 +93,7 @@ def _build(lib: Path) -> None:
 
 
 def available() -> bool:
-    """Whether the native step kernel is compiled and registered (builds it on first call)."""
+    """Whether the native kernels are compiled and registered (builds it on first call)."""
     if "ok" not in _state:
         import jax
 
@@ -98,6 +104,8 @@ def available() -> bool:
             handle = ctypes.cdll.LoadLibrary(str(lib))
             jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.SnowjaxStep),
                                         platform="cpu")
+            jax.ffi.register_ffi_target(REBUILD_TARGET,
+                                        jax.ffi.pycapsule(handle.SnowjaxRebuild), platform="cpu")
             _state.update(ok=True, error=None, handle=handle)
         except Exception as exc:  # noqa: BLE001 - any failure means: use the XLA step
             _state.update(ok=False, error=f"{type(exc).__name__}: {exc}")

@@ -344,31 +344,48 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     int64_t nan_bit, int64_t overlap_bit, int64_t n_bands) {
   const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
                   after_breakage, interval, rule, nan_bit, overlap_bit, n_bands};
-  auto dims = nbr.dimensions();
-  if (dims.size() != 2) return ffi::Error::InvalidArgument("nbr must be [K, R]");
-  if (par.element_count() != kNP) return ffi::Error::InvalidArgument("params vector size");
+  // Leading axes are members (vmap_method="broadcast_all": every input has them), run one
+  // after the other; each member's arrays are contiguous.
+  const auto pd = pos.dimensions(), nd = nbr.dimensions();
+  if (pd.size() < 2 || pd[pd.size() - 1] != 2) return ffi::Error::InvalidArgument("pos must be [..., N, 2]");
+  if (nd.size() != pd.size()) return ffi::Error::InvalidArgument("nbr must be [..., K, R]");
+  int64_t members = 1;
+  for (size_t d = 0; d + 2 < pd.size(); ++d) members *= pd[d];
+  const int64_t n = pd[pd.size() - 2], K = nd[nd.size() - 2], R = nd[nd.size() - 1];
   if (n_bands < 1) return ffi::Error::InvalidArgument("n_bands must be positive");
-  if (nb_rad.element_count() != nbr.element_count() ||
-      nb_mass.element_count() != nbr.element_count() ||
-      nb_mob.element_count() != nbr.element_count() || h0.element_count() != nbr.element_count())
+  if (members < 1) return ffi::Error::Success();
+  const int64_t slots = K * R;
+  auto per = [&](const auto& buf, int64_t size) { return buf.element_count() == members * size; };
+  if (!per(par, kNP)) return ffi::Error::InvalidArgument("params vector size");
+  if (!per(vel, 2 * n) || !per(disp, 2 * n) || !per(omg, n) || !per(rad, n) || !per(mass, n) ||
+      !per(inert, n) || !per(mobile, n) || !per(band, n) || !per(step, 1))
+    return ffi::Error::InvalidArgument("the per-disk arrays differ in size");
+  if (!per(nb_rad, slots) || !per(nb_mass, slots) || !per(nb_mob, slots) || !per(h0, slots) ||
+      !per(h1, slots) || !per(h2, slots) || !per(h3, slots) || !per(h4, slots))
     return ffi::Error::InvalidArgument("the table's [K, R] arrays differ in size");
   auto run = [&](auto zero) {  // the same call for T = float and T = double
     using T = decltype(zero);
-    const T* hist[5] = {h0.typed_data<T>(), h1.typed_data<T>(), h2.typed_data<T>(),
-                        h3.typed_data<T>(), h4.typed_data<T>()};
-    T* hist_o[5] = {g0->typed_data<T>(), g1->typed_data<T>(), g2->typed_data<T>(),
-                    g3->typed_data<T>(), g4->typed_data<T>()};
     // the rule and the bonded dashpot as template arguments: no select computes both sides
     auto step_fn = o.rule == 0 ? (o.bond_dashpot ? Step<T, false, true> : Step<T, false, false>)
                                : (o.bond_dashpot ? Step<T, true, true> : Step<T, true, false>);
-    err->typed_data()[0] = step_fn(
-        o, rad.element_count(), dims[0], dims[1], pos.typed_data<T>(), vel.typed_data<T>(),
-        omg.typed_data<T>(), disp.typed_data<T>(), rad.typed_data<T>(), mass.typed_data<T>(),
-        inert.typed_data<T>(), mobile.typed_data(), nbr.typed_data(), nb_rad.typed_data<T>(),
-        nb_mass.typed_data<T>(), nb_mob.typed_data(), hist,
-        par.typed_data<T>(), step.typed_data()[0], band.typed_data(), pos_o->typed_data<T>(),
-        vel_o->typed_data<T>(), omg_o->typed_data<T>(), disp_o->typed_data<T>(), hist_o,
-        crit->typed_data<T>());
+    for (int64_t m = 0; m < members; ++m) {
+      const int64_t v = 2 * n * m, d = n * m, s = slots * m;
+      const T* hist[5] = {h0.typed_data<T>() + s, h1.typed_data<T>() + s,
+                          h2.typed_data<T>() + s, h3.typed_data<T>() + s,
+                          h4.typed_data<T>() + s};
+      T* hist_o[5] = {g0->typed_data<T>() + s, g1->typed_data<T>() + s,
+                      g2->typed_data<T>() + s, g3->typed_data<T>() + s,
+                      g4->typed_data<T>() + s};
+      err->typed_data()[m] = step_fn(
+          o, n, K, R, pos.typed_data<T>() + v, vel.typed_data<T>() + v,
+          omg.typed_data<T>() + d, disp.typed_data<T>() + v, rad.typed_data<T>() + d,
+          mass.typed_data<T>() + d, inert.typed_data<T>() + d, mobile.typed_data() + d,
+          nbr.typed_data() + s, nb_rad.typed_data<T>() + s, nb_mass.typed_data<T>() + s,
+          nb_mob.typed_data() + s, hist, par.typed_data<T>() + kNP * m,
+          step.typed_data()[m], band.typed_data() + d, pos_o->typed_data<T>() + v,
+          vel_o->typed_data<T>() + v, omg_o->typed_data<T>() + d,
+          disp_o->typed_data<T>() + v, hist_o, crit->typed_data<T>() + m);
+    }
     return ffi::Error::Success();
   };
   switch (pos.element_type()) {
