@@ -91,7 +91,7 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   // a coin flip that a branch would mispredict)
   const int64_t most = int64_t(offsets.size()) * 3 * cap;
   std::vector<int32_t> owned(most + 1), reverse(most + 1);
-  const T half_L = T(0.25) * L;  // below it, dx - L round(dx / L) is dx exactly
+  const T quarter_L = T(0.25) * L;  // below it, dx - L round(dx / L) is dx exactly
   for (int32_t i = 0; i < r32; ++i) {
     // the first cap disks of each neighbouring cell, as spans of the cell order, merged
     // where they follow each other
@@ -117,7 +117,7 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
       for (int32_t p = p0; p < p1; ++p) {
         const int32_t j = sj[p];
         T ddx = sx[p] - xi;
-        if (std::abs(ddx) >= half_L) ddx = ddx - L * std::nearbyint(ddx / L);
+        if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
         const T ddy = sy[p] - yi;
         const T reach = (ri + sr[p]) + skin;
         const bool ok = (j != i) & (mob_i | (smob[p] != 0)) &
