@@ -43,12 +43,22 @@ class Direction(NamedTuple):
         terms = [(c, n) for c, n in zip(self.coefficients, U_NAMES, strict=True)
                  if abs(c) >= 0.005]
         text = " ".join(f"{'-' if c < 0 else '+'} {abs(c):.2f} {n}" for c, n in terms)
-        return text.removeprefix("+ ") + f" = {self.value:.3g} +- {self.std:.2g}"
+        value = _at_precision(self.value, self.std)
+        return text.removeprefix("+ ") + f" = {value} +- {self.std:.2g}"
 
     def covers(self, u, k: float = 2.0) -> bool:
         """Whether ``u`` (a point in u) projects within ``k`` stds of the value."""
         return bool(abs(float(self.coefficients @ np.asarray(u, float)) - self.value)
                     <= k * self.std)
+
+
+def _at_precision(value: float, std: float) -> str:
+    """``value`` to the decimal of its std's second significant digit (0.000 for a round-off
+    1e-17 +- 0.05, 12.3 for 12.34 +- 3.2); three significant digits where std is not finite."""
+    if not (math.isfinite(std) and std > 0.0):
+        return f"{value:.3g}"
+    decimals = max(0, 1 - math.floor(math.log10(std)))
+    return f"{round(value, decimals) + 0.0:.{decimals}f}"  # + 0.0: no "-0.000"
 
 
 def constrained_directions(ds) -> list[Direction]:

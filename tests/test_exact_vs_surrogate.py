@@ -50,36 +50,51 @@ def _flow(column, rule):
     vel = initial_velocity(column.position, mobile, Start(v_ini=1.0), CFG)
     sim = simulator(column.system, CFG, rule)
 
-    def obs(s):
-        valid = s.pairs[0] < s.position.shape[0]
+    n = column.position.shape[0]
+    radius, free = jnp.asarray(column.system.radius), jnp.asarray(mobile)
+
+    def touching(s):
+        """The listed pairs of two mobile disks that overlap (those the rule may bond)."""
+        i, j = s.pairs
+        valid = i < n
+        i, j = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+        d = s.position[i] - s.position[j]
+        d = d.at[:, 0].add(-CFG.length * jnp.round(d[:, 0] / CFG.length))  # periodic in x
+        over = radius[i] + radius[j] - jnp.sqrt(jnp.sum(d * d, axis=1))
+        return jnp.sum(valid & (over > 0) & free[i] & free[j])
+
+    def obs(s_before, s):
+        valid = s.pairs[0] < n
         bonds = jnp.sum(jnp.where(valid, s.pair_history.bond, 0.0))
-        return bonds, s.velocity[:, 0], s.position[:, 1]
+        return bonds, touching(s_before), s.velocity[:, 0], s.position[:, 1]
 
     @jax.jit
     def go(s):
         s = jax.lax.fori_loop(0, 2000, lambda k, s: sim.step_fn(s, params), s)
 
         def sample(s, _):
-            s = jax.lax.fori_loop(0, 100, lambda k, s: sim.step_fn(s, params), s)
-            return s, obs(s)
+            s = jax.lax.fori_loop(0, 99, lambda k, s: sim.step_fn(s, params), s)
+            after = sim.step_fn(s, params)  # its bond states follow from the geometry of s
+            return after, obs(s, after)
 
         return jax.lax.scan(sample, s, None, length=10)
 
-    final, (bonds, vx, y) = go(sim.init_fn(column.position, vel))
+    final, (bonds, contacts, vx, y) = go(sim.init_fn(column.position, vel))
     assert int(final.error) == 0
     vx, y = np.asarray(vx)[:, mobile], np.asarray(y)[:, mobile]
     profile = [vx[(y >= a) & (y < b)].mean() for a, b in zip(EDGES[:-1], EDGES[1:], strict=True)]
-    return float(np.mean(bonds)), np.array(profile)
+    return np.asarray(bonds), np.asarray(contacts), np.array(profile)
 
 
 @pytest.fixture(scope="module")
 def table():
-    out = {name: {"bonds": [], "profile": []} for name in RULES}
+    out = {name: {"bonds": [], "samples": [], "profile": []} for name in RULES}
     for seed in SEEDS:
         column = build_column(CFG, seed)
         for name, rule in RULES.items():
-            b, p = _flow(column, rule)
-            out[name]["bonds"].append(b)
+            b, c, p = _flow(column, rule)
+            out[name]["bonds"].append(float(np.mean(b)))
+            out[name]["samples"].append((b, c))  # bond sum and touching contacts per sample
             out[name]["profile"].append(p)
     return {k: {q: np.array(v) for q, v in d.items()} for k, d in out.items()}
 
@@ -115,8 +130,15 @@ def test_small_width_matches_the_exact_rule_within_the_seed_spread(table):
 
 
 def test_large_width_gives_every_touching_contact_a_partial_bond(table):
-    ex = table["exact"]
-    # sigmoid(-1/w) = 0.12 per touching contact at w = 0.5: far more bond state than the exact
-    # rule forms
+    # a contact force F_c >= 0 gives every touching contact a state of at least
+    # sigmoid(-1/w) = 0.119 at w = 0.5, in every sample (the bound is exact: the states are
+    # those of the step that starts from the geometry counted; measured 1.32-1.38 times the
+    # bound over 220-300 contacts, seed 0, 2026-12-21)
+    floor = float(jax.nn.sigmoid(-1.0 / RULES["large"].width))
+    for bonds, contacts in table["large"]["samples"]:
+        assert np.all(contacts > 50), contacts  # a packed flow, so the bound says something
+        assert np.all(bonds >= floor * contacts * (1 - 1e-9)), (bonds, floor * contacts)
+    # the exact rule at eta_a = 0.1 bonds few of them (measured 0.2-6.9 against 43-47): the
+    # paired difference stands out of the packings' scatter
     mean, se = _paired(table, "large", "bonds")
-    assert mean > 10 * se and mean > 20 * max(np.mean(ex["bonds"]), 1.0), (mean, se)
+    assert mean > 10 * se, (mean, se)

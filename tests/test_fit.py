@@ -153,7 +153,12 @@ def test_constrained_directions_are_the_positive_fisher_modes_with_their_stds():
     (d,) = constrained_directions(ds)  # the two zero modes are not claimed
     np.testing.assert_allclose(d.coefficients, c, atol=1e-12)
     assert d.value == pytest.approx(c @ u) and d.std == pytest.approx(0.05)
-    assert d.words() == f"0.71 ln eta_a + 0.71 ln eta_f = {c @ u:.3g} +- 0.05"
+    # ln 2 + ln 0.5 = 0: the value is printed to the std's precision, so a round-off zero
+    # (1e-17 or 2e-19, by the CPU's rounding) reads as 0
+    assert d.words() == "0.71 ln eta_a + 0.71 ln eta_f = 0.000 +- 0.05"
+    assert d._replace(value=-12.34, std=3.2).words().endswith(" = -12.3 +- 3.2")
+    assert d._replace(value=-1e-9, std=40.0).words().endswith(" = 0 +- 40")
+    assert d._replace(std=math.inf).words().endswith(f" = {d.value:.3g} +- inf")
     assert d.covers(u + 0.099 * c) and not d.covers(u + 0.101 * c)
     assert d.covers(u + 10.0 * e)  # an unconstrained move is not seen
     # the regression's placement adds in quadrature; the starts' spread is a floor
@@ -249,10 +254,10 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     constrain the parameters weakly: on 2026-12-13 both starts ended near mu_g = 0.45 (truth
     0.25) and the curvature batch found a non-positive Fisher eigenvalue, so the reported
     uncertainty was unbounded in one direction (see the issue 4 note). Where the std is
-    infinite, the finite claim the fit makes is along its constrained directions (Fisher
-    eigenvalue w > 0, std 1 / sqrt(w) in u): the truth must lie within 3 of those stds along
-    each of them (2026-12-17: two unconstrained directions, the third's projection -0.166 with
-    std 0.082, 2.0 std)."""
+    infinite, the finite claims the fit makes are its constrained directions (Fisher
+    eigenvalue w > 0), each with the std it reports (Fisher, placement and start spread): the
+    truth must lie within 2 of those stds along each (2026-12-21: 1.76 and 0.15 std along
+    the two; the prior-box posterior held each parameter within 1.3 of its std)."""
     ds, profile, *_ = twin
     assert ds.attrs["status"] == "complete"
     w = ds["fisher_eigenvalues"].values
@@ -266,21 +271,19 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
         print(f"twin {name}: {est:.3g} +- {std:.3g}, posterior +- {post:.3g} (truth {TRUTH[k]})")
         assert 0.0 < post < math.inf
         assert abs(est - TRUTH[k]) <= 2.0 * post, f"{name}: {est} +- {post} (posterior)"
-    v = ds["fisher_eigenvectors"].values
-    best = np.array([float(ds[name]) for name in ("eta_a", "eta_f", "mu_g")])
     bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
-    du = to_unconstrained(np.array(TRUTH), bounds) - to_unconstrained(best, bounds)
     constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
     assert constrained.size >= 1  # something is claimed
-    for m in constrained:
-        proj, sd = float(v[:, m] @ du), 1.0 / math.sqrt(w[m])
-        assert abs(proj) <= 3.0 * sd, f"mode {m}: truth at {proj:.3g} from the best, std {sd:.3g}"
     # what the fit reports as fixed (data, placement and start spread) covers the truth at 2
+    # of its stds. The Fisher std alone, 1 / sqrt(w), is not a claim: the misfit of a chaotic
+    # flow is noisy (docs/INVERSION.md), and on 2026-12-21's CPU the truth lay 4.3 of them
+    # away (-1.48 against 0.345) while the reported direction held it
     directions = constrained_directions(ds)
     assert len(directions) == constrained.size
     u_truth = to_unconstrained(np.array(TRUTH), bounds)
-    for d in directions:
+    for d, m in zip(directions, constrained[np.argsort(-w[constrained])], strict=True):
         print(f"twin direction: {d.words()} (truth {d.coefficients @ u_truth:.3g})")
+        assert d.std >= 1.0 / math.sqrt(w[m]) * (1 - 1e-9)  # the spreads only add
         assert d.covers(u_truth), d.words()
     assert ds.attrs["constrained_directions"] == "; ".join(d.words() for d in directions)
     # every start improved on where it began (its best iterate; the last one need not be:

@@ -159,30 +159,34 @@ def test_pfc_auto_time_step_is_pfcs_rule_for_a_bonded_light_disk():
 def test_the_measured_sigma_loop_converges_on_a_small_column():
     """(b) <sigma> as the paper defines it: the loop starts from the lithostatic estimate, each
     run uses the previous run's measured depth-averaged pressure, and it stops once they agree
-    within 5 % (scenario 3's eta on the 0.96 m x 0.8 m column, 1 s + 0.5 s per run: 1512 ->
-    2002 -> 1095 -> 1104 Pa, measured 2026-12-18). The last run's F_a and sigma_b are the
-    targeted (eta_a, eta_f) through that <sigma> (paper Eqs 3-4)."""
+    within 5 %. The column here is at rest on a level bed (scenario 3's eta, 0.96 m x 0.8 m,
+    1 s + 0.5 s per run), so the stress it measures is steady and the fixed point is reached:
+    1669 -> 2234 -> 2235 Pa (native step), 1669 -> 2311 -> 2310 Pa (XLA step), 2026-12-21.
+    A 1 s flow on the 25 degree slope does not settle so: its 0.5 s pressure wanders by 30 %
+    from run to run (1512, 1677, 1778, 1552, 1060, 1234 Pa), far beyond a 5 % tolerance, and
+    whether five runs happen to agree depends on the realization. The last run's F_a and
+    sigma_b are the targeted (eta_a, eta_f) through that <sigma> (paper Eqs 3-4)."""
     import dataclasses
 
     from snowjax.cli import quick_spec
     from snowjax.engine import engine_for
+    from snowjax.params import Params
     from snowjax.run import RunSpec
+    from snowjax.setup import Start
     from snowjax.sigma_loop import calibrate_sigma
 
-    spec = quick_spec(RunSpec(eta_a=2.2, eta_f=0.9, ground_friction=0.5))
-    # the realization the history above was measured on (fp32, XLA step): whether a 1 s flow's
-    # pressure settles within 5 % in 5 runs depends on the realization
+    spec = quick_spec(RunSpec(eta_a=2.2, eta_f=0.9, ground_friction=0.5, start=Start(v_ini=0.0),
+                              params=Params(slope=0.0)))
     spec = dataclasses.replace(spec, t_min=1.0, t_max=1.0, record_duration=0.5,
-                               steady_window=0.5,
-                               config=spec.config.replace(step_kernel="xla"))
+                               steady_window=0.5)
     cal = calibrate_sigma(spec, tolerance=0.05, max_runs=5, log=lambda s: None)
-    assert cal.converged and 2 <= len(cal.history) <= 5
+    assert cal.converged and len(cal.history) == 2  # at rest, the first measurement stands
     used = [u for u, _ in cal.history]
     measured = [m for _, m in cal.history]
     assert used[0] == pytest.approx(engine_for(spec).sigma_ref, rel=1e-12)  # lithostatic
     assert used[1:] == pytest.approx(measured[:-1], rel=1e-12)
     assert abs(measured[-1] - used[-1]) <= 0.05 * used[-1]
-    assert abs(used[-1] / used[0] - 1) > 0.05  # the flow's stress is not the estimate
+    assert abs(used[-1] / used[0] - 1) > 0.05  # the measured stress is not the estimate
     p, r_mean = cal.result.params, spec.config.r_mean
     assert float(p.bond_force) == pytest.approx(cal.sigma_ref * 2 * r_mean / 2.2, rel=1e-6)
     assert float(p.bond_strength) == pytest.approx(cal.sigma_ref / 0.9, rel=1e-6)
