@@ -61,16 +61,23 @@ def displacement_criterion(displacement, band, mobile, n_bands: int):
     Args:
       displacement: [N, 2] m since the last build; band: [N] int32 height band at the build;
       mobile: [N] bool; n_bands: number of bands (static).
+
+    A fixed disk does not move, so its residual is minus its band's mean: a column sliding as a
+    block over the ground row rebuilds once it has slid a skin's worth (it would not if only the
+    flowing disks counted, and contacts with the ground would be missed).
     """
     dx = jnp.where(mobile, displacement[:, 0], 0.0)
     w = mobile.astype(displacement.dtype)
     total = jax.ops.segment_sum(dx, band, n_bands)
     count = jax.ops.segment_sum(w, band, n_bands)
-    mean = total / jnp.maximum(count, 1.0)
-    resid_x = displacement[:, 0] - mean[band]
-    resid = jnp.sqrt(resid_x**2 + displacement[:, 1] ** 2)
-    rmax = jnp.max(jnp.where(mobile, resid, 0.0))
-    occupied = count > 0
+    mean = total / jnp.maximum(count, 1.0)  # a band of fixed disks only: 0
+    resid_x = jnp.where(mobile, displacement[:, 0], 0.0) - mean[band]
+    resid = jnp.sqrt(resid_x**2 + jnp.where(mobile, displacement[:, 1], 0.0) ** 2)
+    r_mobile = jnp.max(jnp.where(mobile, resid, 0.0))
+    r_fixed = jnp.max(jnp.where(mobile, 0.0, resid))
+    occupied = jax.ops.segment_sum(jnp.ones_like(w), band, n_bands) > 0
     adj = jnp.abs(mean[1:] - mean[:-1])
-    adj = jnp.max(jnp.where(occupied[1:] & occupied[:-1], adj, 0.0))
-    return 2.0 * rmax + adj
+    adj = jnp.max(jnp.where(occupied[1:] & occupied[:-1], adj, 0.0), initial=0.0)
+    # a pair moves apart by at most |r_i| + |r_j| + |D_b - D_b'|: two flowing disks, or one
+    # flowing and one fixed (two fixed disks never close in)
+    return jnp.maximum(2.0 * r_mobile, r_mobile + r_fixed) + adj

@@ -156,6 +156,34 @@ def test_criterion_ignores_uniform_translation_and_sees_relative_motion():
     del cfg
 
 
+def test_criterion_bounds_how_far_any_two_disks_close_in_including_fixed_ones():
+    """The guarantee of docs/MODEL.md §8: for two disks in the same or adjacent bands, not both
+    fixed, |Delta_i - Delta_j| <= criterion. A fixed disk does not move, so a block sliding
+    over the ground row closes in on it by the slide: before 2026-12-21 only flowing disks
+    counted, the criterion of a rigid slide was 0, and contacts with the ground were missed."""
+    rng = np.random.default_rng(0)
+    n, n_bands = 60, 5
+    for trial in range(50):
+        band = rng.integers(0, n_bands, n)
+        mobile = rng.random(n) < 0.7
+        disp = rng.normal(0.0, 0.01, (n, 2)) + np.array([rng.normal(0.0, 0.3), 0.0])
+        disp[~mobile] = 0.0  # a fixed disk never moves
+        c = float(displacement_criterion(jnp.asarray(disp), jnp.asarray(band, jnp.int32),
+                                         jnp.asarray(mobile), n_bands))
+        i, j = np.triu_indices(n, 1)
+        near = (np.abs(band[i] - band[j]) <= 1) & (mobile[i] | mobile[j])
+        gap = np.linalg.norm(disp[i] - disp[j], axis=1)[near]
+        assert gap.max() <= c * (1 + 1e-12), (trial, gap.max(), c)
+    # a rigid slide by 0.02 m over a fixed row in the same band: the slide itself
+    band = jnp.zeros(4, jnp.int32)
+    mobile = jnp.array([True, True, False, False])
+    slide = jnp.array([[0.02, 0.0], [0.02, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    assert float(displacement_criterion(slide, band, mobile, 1)) == pytest.approx(0.02)
+    # and over a row of its own (a band of fixed disks only, mean 0) below it
+    band = jnp.array([1, 1, 0, 0], jnp.int32)
+    assert float(displacement_criterion(slide, band, mobile, 2)) == pytest.approx(0.02)
+
+
 def test_fast_uniform_flow_does_not_rebuild_every_step():
     """A column translating at 30 m/s needs no rebuilds (relative criterion)."""
     cfg = config64(length=1.6, dt=2e-5)

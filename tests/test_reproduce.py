@@ -96,18 +96,18 @@ def test_scenario_7_is_nearly_uniform_in_height(quick):
 
 
 @slow
-def test_scenario_2_is_slower_than_scenario_1(quick):
-    """Holds in quick mode (3 s of flow), but as an early-time effect: scenario 2's packed column
-    starts with most contacts bonded and those bonds break over the first seconds. In long runs
-    snowjax gives the two nearly the same velocities (2 % apart at t = 110 s, the paper: 25 %);
-    see the module docstring of snowjax.reproduce. This test does not confirm the paper's
-    steady-state claim. Nor is the ordering robust at this size: on the native kernel's fp32
-    realization of the same quick runs scenario 2 came out faster (mean velocity 4.84 against
-    4.72 m/s, 2026-12-18), so it holds for the fixture's realization, not in general."""
-    ds1, m1 = metrics(quick[0], "scenario_1")
-    ds2, m2 = metrics(quick[0], "scenario_2")
-    assert A.recording_mean_velocity(ds2) < A.recording_mean_velocity(ds1)
-    assert m2.surface_velocity < m1.surface_velocity
+def test_scenario_2_bonds_its_column_and_scenario_1_does_not(quick):
+    """eta_a = 10 puts F_a at a tenth of <sigma> 2 r_mean, so most contacts of scenario 2's
+    column bond; eta_a = 0.1 puts it ten times above, so scenario 1 bonds almost none
+    (measured 2026-12-21: 0.64 above and 0.95 below the middle of the flow against 0.0 and
+    0.0004). The paper's other claim, that scenario 2 is slower, is not tested here: at this size
+    the ordering depends on the realization (scenario 2's surface came out faster, 5.06 against
+    4.93 m/s, after the rebuild fix of 2026-12-21; its mean velocity faster on the native step
+    on 2026-12-18), and at full size the two agree within the seed spread (docs/REPRODUCE.md)."""
+    _, m1 = metrics(quick[0], "scenario_1")
+    _, m2 = metrics(quick[0], "scenario_2")
+    assert min(m2.bond_fraction_upper, m2.bond_fraction_lower) > 0.3, m2
+    assert max(m1.bond_fraction_upper, m1.bond_fraction_lower) < 0.05, m1
 
 
 @slow

@@ -73,32 +73,40 @@ std::vector<T>& scratch(int which, int64_t size) {
   return b;
 }
 
-// snowjax.neighbors.displacement_criterion of the displacement disp [n, 2] [m]: twice the
-// largest mobile-disk displacement relative to its band's mean x displacement, plus the
-// largest jump of that mean between adjacent occupied bands.
+// snowjax.neighbors.displacement_criterion of the displacement disp [n, 2] [m]: the largest
+// residual of a flowing disk (its displacement less its band's mean x displacement), twice,
+// or plus the largest of a fixed disk (minus its band's mean), plus the largest jump of that
+// mean between adjacent bands holding any disk.
 template <typename T>
 T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32_t* band) {
   std::vector<T>& total = scratch<T>(19, n_bands);
   std::vector<T>& count = scratch<T>(20, n_bands);
+  std::vector<T>& any = scratch<T>(18, n_bands);
   std::fill(total.begin(), total.begin() + n_bands, T(0));
   std::fill(count.begin(), count.begin() + n_bands, T(0));
+  std::fill(any.begin(), any.begin() + n_bands, T(0));
   for (int64_t d = 0; d < n; ++d) {
     total[band[d]] += mob[d] != T(0) ? disp[2 * d] : T(0);
     count[band[d]] += mob[d];
+    any[band[d]] += T(1);
   }
   for (int64_t b = 0; b < n_bands; ++b) total[b] = total[b] / (count[b] > T(1) ? count[b] : T(1));
-  T r2max = T(0), adj = T(0);  // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
+  // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
+  T r2_mobile = T(0), r2_fixed = T(0), adj = T(0);
   for (int64_t d = 0; d < n; ++d) {
-    const T rx = disp[2 * d] - total[band[d]], ry = disp[2 * d + 1];
+    const bool m = mob[d] != T(0);
+    const T rx = (m ? disp[2 * d] : T(0)) - total[band[d]], ry = m ? disp[2 * d + 1] : T(0);
     const T r2 = rx * rx + ry * ry;
-    r2max = mob[d] != T(0) && r2 > r2max ? r2 : r2max;
+    r2_mobile = m && r2 > r2_mobile ? r2 : r2_mobile;
+    r2_fixed = !m && r2 > r2_fixed ? r2 : r2_fixed;
   }
-  const T rmax = std::sqrt(r2max);
+  const T r_mobile = std::sqrt(r2_mobile), r_fixed = std::sqrt(r2_fixed);
   for (int64_t b = 0; b + 1 < n_bands; ++b) {
     const T a = std::abs(total[b + 1] - total[b]);
-    adj = count[b] > T(0) && count[b + 1] > T(0) && a > adj ? a : adj;
+    adj = any[b] > T(0) && any[b + 1] > T(0) && a > adj ? a : adj;
   }
-  return T(2) * rmax + adj;
+  const T pairs = T(2) * r_mobile > r_mobile + r_fixed ? T(2) * r_mobile : r_mobile + r_fixed;
+  return pairs + adj;
 }
 
 template <typename T, bool SMOOTH, bool BOND_DASHPOT>
