@@ -133,7 +133,7 @@ def test_large_width_gives_every_touching_contact_a_partial_bond(table):
     # a contact force F_c >= 0 gives every touching contact a state of at least
     # sigmoid(-1/w) = 0.119 at w = 0.5, in every sample (the bound is exact: the states are
     # those of the step that starts from the geometry counted; measured 1.32-1.38 times the
-    # bound over 220-300 contacts, seed 0, 2026-12-21)
+    # bound over 220-300 contacts, seed 0, 2026-12-21, before the rebuild fix)
     floor = float(jax.nn.sigmoid(-1.0 / RULES["large"].width))
     for bonds, contacts in table["large"]["samples"]:
         assert np.all(contacts > 50), contacts  # a packed flow, so the bound says something

@@ -256,8 +256,9 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     uncertainty was unbounded in one direction (see the issue 4 note). Where the std is
     infinite, the finite claims the fit makes are its constrained directions (Fisher
     eigenvalue w > 0), each with the std it reports (Fisher, placement and start spread): the
-    truth must lie within 2 of those stds along each (2026-12-21: 1.76 and 0.15 std along
-    the two; the prior-box posterior held each parameter within 1.3 of its std)."""
+    truth must lie within 2 of those stds along each (2026-12-21, before the rebuild fix: 1.76
+    and 0.15 std along the two; the prior-box posterior held each parameter within 1.3 of its
+    std)."""
     ds, profile, *_ = twin
     assert ds.attrs["status"] == "complete"
     w = ds["fisher_eigenvalues"].values

@@ -63,10 +63,10 @@ def test_dataset_contract(quick_file):
     assert np.max(gain) < g_t, (gain, g_t)  # measured 2.6 against 4.1 m/s2
     # the lowest bin carries the weight above it. One 10-frame bin at this size holds that only
     # to the force chains' scatter: over packings 0-5 it carried 1.26, 0.97, 1.05, 0.93, 1.11
-    # and 0.96 times the weight (mean 1.05, sd 0.12; 2026-12-21; an earlier CPU's rounding gave
-    # 1.02 for packing 0), so the check is at 3 sd. It catches a stress off by a factor (the
-    # bin area, a pair counted twice), not a 10 % bias; the bin-by-bin lithostatic check below
-    # needs a steady full-size run
+    # and 0.96 times the weight (mean 1.05, sd 0.12; 2026-12-21, before the rebuild fix; an
+    # earlier CPU's rounding gave 1.02 for packing 0), so the check is at 3 sd. It catches a
+    # stress off by a factor (the bin area, a pair counted twice), not a 10 % bias; the
+    # bin-by-bin lithostatic check below needs a steady full-size run
     k = int(np.argmax(body))
     above = g_n * (0.5 * rho[k] + np.sum(rho[k + 1 :])) * dy
     assert ds["stress_yy"].values[k] == pytest.approx(above, rel=0.36)
