@@ -78,6 +78,6 @@ def displacement_criterion(displacement, band, mobile, n_bands: int):
     occupied = jax.ops.segment_sum(jnp.ones_like(w), band, n_bands) > 0
     adj = jnp.abs(mean[1:] - mean[:-1])
     adj = jnp.max(jnp.where(occupied[1:] & occupied[:-1], adj, 0.0), initial=0.0)
-    # a pair moves apart by at most |r_i| + |r_j| + |D_b - D_b'|: two flowing disks, or one
-    # flowing and one fixed (two fixed disks never close in)
+    # two disks move relative to each other by at most |r_i| + |r_j| + |D_b - D_b'|: two
+    # flowing ones, or one flowing and one fixed (two fixed disks never close in)
     return jnp.maximum(2.0 * r_mobile, r_mobile + r_fixed) + adj
