@@ -9,7 +9,7 @@ are active), then time ``--repeats`` compiled chunks of ``--steps`` steps each a
 median. Scenario 7 starts with the column bonded (everything bonded), so the bond law is
 exercised on every contact. Rebuilds happen inside the timed chunks whenever the neighbour
 criterion asks for them; their count is reported. Peak memory is the process's maximum resident
-set size. The peer, LAMMPS on the same system (``../shared/peers/lammps_speed.sh``, 1 and 2 MPI
+set size. The peer, LAMMPS on the same system (``benchmarks/peers/lammps_speed.sh``, 1 and 2 MPI
 ranks), is measured in the same run after snowjax when ``lmp`` is installed (null otherwise).
 ``--pin CORE`` runs snowjax on that one core (as ``taskset -c CORE``; LAMMPS is not pinned).
 On the 2-core machine of docs/PERFORMANCE.md unpinned figures of the same code flip between two
@@ -103,11 +103,11 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
     }
 
 
-PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "peers" / "lammps_speed.sh"
+PEER = Path(__file__).resolve().parent / "peers" / "lammps_speed.sh"
 
 
 def lammps(steps: int, cores=None) -> dict:
-    """LAMMPS's us/step on 1 and 2 ranks from the shared peer script (nulls without ``lmp``);
+    """LAMMPS's us/step on 1 and 2 ranks from the peer script (nulls without ``lmp``);
     ``cores``: the CPU cores it may use (default: this process's)."""
     none = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}
     script = Path(os.environ.get("SNOWJAX_LAMMPS_SPEED", PEER))
