@@ -679,8 +679,4 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
             ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g}"
                       for k, nm in enumerate(PARAMETERS)))
-        log("within the constrained directions only: " + ", ".join(
-            f"{nm} +- {partial['constrained_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)) +
-            "; the others held at the best values: " + ", ".join(
-            f"{nm} +- {partial['conditional_std'][k]:.2g}" for k, nm in enumerate(PARAMETERS)))
     return ds

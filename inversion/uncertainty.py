@@ -1,9 +1,9 @@
 """Uncertainties of a fit: the placement of the fitted minimum (delta method), and the finite
-partial uncertainties from the Fisher eigen-decomposition. ``docs/INVERSION.md`` derives them.
+prior-box posterior from the Fisher eigen-decomposition. ``docs/INVERSION.md`` derives them.
 
 Example::
 
-    partial_uncertainties(xr.open_dataset("fit.nc"))["constrained_std"]
+    partial_uncertainties(xr.open_dataset("fit.nc"))["posterior_std"]
 """
 
 from __future__ import annotations
@@ -51,12 +51,6 @@ def location_covariance(d, loss):
 
 
 PARTIAL_DOC = {
-    "conditional_std": "uncertainty of this parameter with the other free ones held at the best "
-                       "values (1/sqrt of the Fisher diagonal; inf where that is <= 0); data term "
-                       "only",
-    "constrained_std": "uncertainty within the constrained directions only (Fisher pseudo-"
-                       "inverse over the modes with eigenvalue > 0); data term only; it says "
-                       "nothing about the unconstrained directions, along which it is unbounded",
     "posterior_std": "uncertainty with the fit's prior box (ln eta uniform on eta_bounds, mu_g "
                      "uniform on mu_bounds; Gaussian approximation in u): data where they "
                      "constrain, the box where they do not; at least the start spread; equal "
@@ -74,25 +68,18 @@ def prior_variance(mu_bounds, eta_bounds) -> np.ndarray:
 
 def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
                           eta_bounds=None) -> dict[str, np.ndarray]:
-    """Finite uncertainties for a fit whose full ``*_std`` may be infinite.
+    """Finite per-parameter uncertainties for a fit whose full ``*_std`` may be infinite.
 
-    From the Fisher eigen-decomposition F = V diag(w) V^T that :func:`fit` stores
-    (``fisher_eigenvalues``, ``fisher_eigenvectors``, in u) and the best parameters:
+    ``posterior_std``: where ``*_std`` is infinite, sqrt of the diagonal of
+    (V diag(max(w, 0)) V^T + Pi)^-1, with F = V diag(w) V^T the Fisher eigen-decomposition that
+    :func:`fit` stores (in u) and Pi the inverse variances of the prior box
+    (:func:`prior_variance`), mapped to physical units with the coordinate Jacobian at the best
+    point and at least the start spread; along an unconstrained direction it is the box's
+    width. Where ``*_std`` is finite, ``*_std`` (it holds the placement noise of the minimum
+    too). Finite for every free parameter; 0 for a fixed one.
 
-    - ``conditional_std``: 1/sqrt(F_ii), each parameter alone with the others held at the best
-      values (never larger than the full std; inf where F_ii <= 0);
-    - ``constrained_std``: sqrt of the diagonal of V diag(1/w, w > 0; 0 otherwise) V^T, the
-      spread that the constrained directions allow; a parameter that lies wholly along an
-      unconstrained direction gets 0 here and inf in ``*_std``, so read the two together.
-
-    Both are mapped to physical units with the coordinate Jacobian at the best point, as
-    ``*_std`` is, and both omit the regression's placement noise and the start spread that
-    ``*_std`` includes;
-    - ``posterior_std``: where ``*_std`` is infinite, sqrt of the diagonal of
-      (V diag(max(w, 0)) V^T + Pi)^-1, Pi the inverse variances of the prior box
-      (:func:`prior_variance`), at least the start spread; along an unconstrained direction it
-      is the box's width. Where ``*_std`` is finite, ``*_std`` (it holds the placement noise
-      of the minimum too). Finite for every free parameter.
+    What the data alone fix is stated per direction, not per parameter
+    (:func:`inversion.directions.constrained_directions`); ``docs/INVERSION.md`` says why.
 
     Works on a fit file written before these variables existed (eta_bounds then (0.01, 100)).
     """
@@ -107,13 +94,7 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     w, v = w[used], v[:, used]  # [m], [3, m]
     theta = np.array([float(ds[name]) for name in PARAMETERS])
     jac = jacobian_diag(to_unconstrained(theta, mu_bounds), mu_bounds)
-    fii = np.einsum("ik,k,ik->i", v, w, v)
     free = np.abs(v).sum(1) > 0  # a fixed parameter has a zero row
-    with np.errstate(divide="ignore"):
-        cond = np.where(fii > 0, 1.0 / np.sqrt(np.where(fii > 0, fii, 1.0)), np.inf)
-        inv_w = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
-    cons = np.sqrt(np.einsum("ik,k,ik->i", v, inv_w, v))
-    cond = np.where(free, cond, 0.0)
     fr = np.flatnonzero(free)
     precision = (v * np.maximum(w, 0.0)) @ v.T + np.diag(1.0 / prior_variance(mu_bounds,
                                                                                eta_bounds))
@@ -126,4 +107,4 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     full = np.array([float(ds[f"{name}_std"]) if f"{name}_std" in ds else np.inf
                      for name in PARAMETERS])
     post = np.where(np.isfinite(full), full, np.where(free, np.fmax(post * jac, spread), 0.0))
-    return {"conditional_std": cond * jac, "constrained_std": cons * jac, "posterior_std": post}
+    return {"posterior_std": post}

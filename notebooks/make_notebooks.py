@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt
 from IPython.display import Image, display
 
 import inversion
+from inversion.directions import constrained_directions
 from inversion.fit import fit, partial_uncertainties, plot_fit
 from inversion.profiles import load_default
 from snowjax.cli import fit_settings
@@ -42,8 +43,8 @@ if full.exists():
         part = partial_uncertainties(res)
         for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
             print(f"{name} = {float(res[name]):.3g}: std {float(res[name + '_std']):.2g}, "
-                  f"constrained {part['constrained_std'][k]:.2g}, "
-                  f"conditional {part['conditional_std'][k]:.2g}")
+                  f"with the prior box {part['posterior_std'][k]:.2g}")
+        print("what the data fix:", "; ".join(d.words() for d in constrained_directions(res)))
     png = full.with_suffix(".png")
     if png.exists():
         display(Image(filename=str(png)))
@@ -90,10 +91,10 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             "## The full-size result\n\n"
             f"`docs/fits/{which}_full.nc` holds the full-size fit of this profile (1329 disks, "
             "hours on 2 cores; its command is in docs/RESULTS.md). Where a direction is "
-            "unconstrained, every `*_std` is infinite; `*_constrained_std` is the spread "
-            "within the constrained directions and `*_conditional_std` the spread of one "
-            "parameter with the others held at the best values (data term only, see "
-            "`inversion.fit.partial_uncertainties`)."),
+            "unconstrained, every `*_std` is infinite; `*_posterior_std` bounds that "
+            "direction by the fit's prior box (see `inversion.fit.partial_uncertainties`), "
+            "and what the data fix is printed as combinations of the parameters with their "
+            "stds (`inversion.directions.constrained_directions`)."),
         nbf.v4.new_code_cell(FULL_RESULT.replace("WHICH", which)),
     ]
     return nb

@@ -10,6 +10,7 @@ import pytest
 
 from inversion.directions import constrained_directions
 from inversion.fit import (
+    PARAMETERS,
     Evaluator,
     FitSpec,
     antithetic_gradient,
@@ -114,31 +115,6 @@ def _fisher_ds(f, theta, free=(0, 1, 2)):
     for name, value in zip(("eta_a", "eta_f", "mu_g"), theta, strict=True):
         ds[name] = ((), value)
     return ds
-
-
-def test_partial_uncertainties_match_the_inverse_and_the_diagonal_of_a_known_fisher():
-    rng = np.random.default_rng(4)
-    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    theta = (0.3, 2.0, 0.4)
-    jac = jacobian_diag(to_unconstrained(np.array(theta)))
-    # positive definite: the constrained std is the full one, sqrt(diag F^-1); the
-    # conditional one is 1/sqrt(F_ii), never larger (Cauchy-Schwarz)
-    f = q @ np.diag([4.0, 1.0, 0.25]) @ q.T
-    got = partial_uncertainties(_fisher_ds(f, theta))
-    np.testing.assert_allclose(got["constrained_std"], np.sqrt(np.diag(np.linalg.inv(f))) * jac,
-                               rtol=1e-10)
-    np.testing.assert_allclose(got["conditional_std"], jac / np.sqrt(np.diag(f)), rtol=1e-10)
-    assert np.all(got["conditional_std"] < got["constrained_std"])
-    # one unconstrained direction along mu_g alone: mu_g's conditional std is inf and its
-    # constrained std 0, the others see only their own block
-    f = np.diag([4.0, 1.0, -0.5])
-    got = partial_uncertainties(_fisher_ds(f, theta))
-    np.testing.assert_allclose(got["constrained_std"][:2], jac[:2] * [0.5, 1.0], rtol=1e-10)
-    assert got["constrained_std"][2] == 0.0 and np.isinf(got["conditional_std"][2])
-    # only mu_g free (eta fixed): the fixed parameters get 0
-    got = partial_uncertainties(_fisher_ds(np.array([[16.0]]), theta, free=(2,)))
-    np.testing.assert_allclose(got["conditional_std"], [0.0, 0.0, jac[2] / 4.0], rtol=1e-10)
-    np.testing.assert_allclose(got["constrained_std"], got["conditional_std"], rtol=1e-10)
 
 
 def test_constrained_directions_are_the_positive_fisher_modes_with_their_stds():
@@ -265,7 +241,6 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     assert int(ds.attrs["unconstrained_directions"]) == int(np.sum(w <= 0))
     for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
         est, std = float(ds[name]), float(ds[f"{name}_std"])
-        assert float(ds[f"{name}_conditional_std"]) <= std  # the others held: never wider
         assert abs(est - TRUTH[k]) <= 2.0 * std, f"{name}: {est} +- {std} vs {TRUTH[k]}"
         # the prior-box posterior is finite and, wherever it claims less than the box, true
         post = float(ds[f"{name}_posterior_std"])
@@ -273,6 +248,26 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
         assert 0.0 < post < math.inf
         assert abs(est - TRUTH[k]) <= 2.0 * post, f"{name}: {est} +- {post} (posterior)"
     bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
+    # whatever a per-parameter uncertainty is called, where it is finite it covers the truth
+    # at 2 of itself (issue 15): every scalar *_std the file writes, in theta and in u
+    u_best = to_unconstrained(np.array([float(ds[n]) for n in PARAMETERS]), bounds)
+    u_truth = to_unconstrained(np.array(TRUTH), bounds)
+    claims = 0
+    for k, name in enumerate(PARAMETERS):
+        for var in ds.data_vars:
+            if ds[var].ndim or not var.endswith("_std"):
+                continue
+            if var.startswith(f"{name}_"):
+                miss = abs(float(ds[name]) - TRUTH[k])
+            elif var == f"u_{name}_std":
+                miss = abs(u_best[k] - u_truth[k])
+            else:
+                continue
+            value = float(ds[var])
+            if np.isfinite(value):
+                claims += 1
+                assert miss <= 2.0 * value, f"{var} = {value:.3g} misses the truth by {miss:.3g}"
+    assert claims >= 3  # at least the three posteriors were checked
     constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
     assert constrained.size >= 1  # something is claimed
     # what the fit reports as fixed (data, placement and start spread) covers the truth at 2
@@ -281,7 +276,6 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     # away (-1.48 against 0.345) while the reported direction held it
     directions = constrained_directions(ds)
     assert len(directions) == constrained.size
-    u_truth = to_unconstrained(np.array(TRUTH), bounds)
     for d, m in zip(directions, constrained[np.argsort(-w[constrained])], strict=True):
         print(f"twin direction: {d.words()} (truth {d.coefficients @ u_truth:.3g})")
         assert d.std >= 1.0 / math.sqrt(w[m]) * (1 - 1e-9)  # the spreads only add
