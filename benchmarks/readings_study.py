@@ -30,7 +30,7 @@ import threading
 import time
 from pathlib import Path
 
-from snowjax.readings import READINGS, score_readings
+from snowjax.readings import READINGS, parse_settings, score_readings
 
 SNOWJAX = [str(Path(sys.executable).with_name("snowjax"))]
 
@@ -106,7 +106,6 @@ def rebuild_tables(out: Path, readings, seeds: int, quick: bool = False):
     """Each reading's table.csv / table.md / table_seeds.csv from the files on disk; nothing is
     run (a missing seed is a "not run" row, counted in the row's status)."""
     from snowjax.catalogue import FULL, QUICK, jobs, with_reading
-    from snowjax.cli import _settings
     from snowjax.io import read_dataset
     from snowjax.repro_table import failed_row, seed_rows, table_row, write_table
     from snowjax.reproduce import job_done
@@ -117,7 +116,7 @@ def rebuild_tables(out: Path, readings, seeds: int, quick: bool = False):
             continue
         # every seed on disk, also those of an earlier invocation with more seeds
         found = max(int(k.rsplit("_seed", 1)[1]) + 1 if "_seed" in k else 1 for k in keys)
-        mode = with_reading(QUICK if quick else FULL, *_settings(list(READINGS[r])))
+        mode = with_reading(QUICK if quick else FULL, *parse_settings(list(READINGS[r])))
         todo = jobs(mode, max(seeds, found))
         runs, sim_wall = [], 0.0
         for job in todo:

@@ -219,11 +219,12 @@ def reproduce(
         _fail(f"--cpu-devices must be >= 0, got {devices}")
     host_devices(devices)
     from .catalogue import FULL, QUICK, with_reading
+    from .readings import parse_settings
     from .reproduce import reproduce as run_all
 
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
     try:
-        cfg, par = _settings(settings or [])
+        cfg, par = parse_settings(settings or [])
         mode = with_reading(QUICK if quick else FULL, cfg, par)
         summary = run_all(out, mode=mode, only=keys, progress=progress, log=typer.echo,
                           batch_size=batch_size, seeds=seeds)
@@ -231,28 +232,6 @@ def reproduce(
         _fail(str(e))
     if summary.interrupted:
         raise typer.Exit(130)
-
-
-def _settings(items: list[str]) -> tuple[dict, dict]:
-    """``--set`` items KEY=VALUE -> (Config changes, Params changes); numbers are parsed."""
-    cfg, par = {}, {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        key, text = key.strip(), text.strip()
-        if not sep or not key or not text:
-            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
-        value: object = text
-        for kind in (int, float):
-            try:
-                value = kind(text)
-                break
-            except ValueError:
-                continue
-        if key.startswith("params."):
-            par[key[len("params."):]] = float(value) if not isinstance(value, str) else value
-        else:
-            cfg[key] = value
-    return cfg, par
 
 
 def _floats(text: str, name: str) -> tuple:

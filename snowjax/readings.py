@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["READINGS", "TOLERANCE", "score_row", "score_readings", "verdicts"]
+__all__ = ["READINGS", "TOLERANCE", "parse_settings", "score_row", "score_readings",
+           "verdicts"]
 
 READINGS: dict[str, tuple[str, ...]] = {
     "baseline": (),
@@ -45,6 +46,36 @@ TOLERANCE = 0.25
 """Largest relative difference from the paper's velocity that counts as agreement [-]."""
 
 QUANTITIES = ("slip_velocity", "surface_velocity")
+
+
+
+def parse_settings(items: list[str]) -> tuple[dict, dict]:
+    """``--set`` items KEY=VALUE -> (Config changes, Params changes); numbers are parsed.
+
+    A key ``params.NAME`` changes a Params field, any other key a Config field.
+
+    Example::
+
+        parse_settings(list(READINGS["d"]))   # ({}, {"stiffness_ratio": 2.0})
+    """
+    cfg, par = {}, {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key or not text:
+            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        value: object = text
+        for kind in (int, float):
+            try:
+                value = kind(text)
+                break
+            except ValueError:
+                continue
+        if key.startswith("params."):
+            par[key[len("params."):]] = float(value) if not isinstance(value, str) else value
+        else:
+            cfg[key] = value
+    return cfg, par
 
 
 def _num(v) -> float:

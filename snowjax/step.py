@@ -47,10 +47,14 @@ def kinetic_energy(state: State, system: System):
     return jnp.sum(jnp.where(system.mobile, ke, 0.0))
 
 
+def rebuild_trigger(config: Config) -> float:
+    """The criterion [m] at which a step rebuilds the table first: (1 - rebuild_safety) skin."""
+    return (1.0 - config.rebuild_safety) * config.skin
+
+
 def needs_rebuild(state: State, sim: Simulator):
     """[] bool: the neighbour criterion asks for a rebuild before the next step (as ``step_fn``)."""
-    cfg = sim.config
-    return state.criterion >= (1.0 - cfg.rebuild_safety) * cfg.skin
+    return state.criterion >= rebuild_trigger(sim.config)
 
 
 def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -> Simulator:
@@ -83,7 +87,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
     space = strip(config.length)
     dtype = jnp.dtype(config.dtype)
     dt = config.dt
-    trigger = (1.0 - config.rebuild_safety) * config.skin
+    trigger = rebuild_trigger(config)
 
     kernel = step_kernel(config, rule)
 

@@ -7,8 +7,7 @@ import math
 import pytest
 
 from snowjax.catalogue import FULL, with_reading
-from snowjax.cli import _settings
-from snowjax.readings import READINGS, TOLERANCE, score_readings, score_row
+from snowjax.readings import READINGS, TOLERANCE, parse_settings, score_readings, score_row
 
 
 def _row(slip, surface, shape_match="yes", spread=("", ""), paper=(7.0, 33.0)):
@@ -50,7 +49,7 @@ def test_within_spread_means_within_two_seed_standard_deviations():
 
 @pytest.mark.parametrize("name", sorted(READINGS))
 def test_every_named_reading_is_a_valid_setting(name):
-    cfg, par = _settings(list(READINGS[name]))
+    cfg, par = parse_settings(list(READINGS[name]))
     mode = with_reading(FULL, cfg, par)
     assert (mode == FULL) == (name == "baseline")
 
