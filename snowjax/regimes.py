@@ -78,7 +78,7 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
             h = float(m["flow_height"])
             ok = np.isfinite(m["velocity"].values) & (y <= (h if np.isfinite(h) else y.max()))
             ax.plot(m["velocity"].values[ok], y[ok], color=_COLORS.get(r, "k"), lw=1.5,
-                    label=f"smooth: {r}")
+                    label=f"{ds.attrs.get('rule', 'sweep')}: {r}")
             if compare is not None and a in compare["eta_a"] and f in compare["eta_f"] \
                     and g in compare["mu_g"]:
                 c = compare.sel(eta_a=a, eta_f=f, mu_g=g)
@@ -108,6 +108,14 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
         for j, f in enumerate(ef):
             ax.text(j, i, str(reg.sel(eta_a=a, eta_f=f).item()), ha="center", va="center",
                     fontsize=6, color="w")
+    # the paper's Fig 10 text: the flow is strongly affected once eta_f < eta_a (its Fig 4:
+    # sheared where eta_a is low and eta_f high, stopped in the opposite corner)
+    if len(ea) > 1 and len(ef) > 1:
+        jj = np.arange(len(ef), dtype=float)
+        ii = np.interp(np.log(ef), np.log(ea), np.arange(len(ea), dtype=float),
+                       left=np.nan, right=np.nan)
+        ax.plot(jj, ii, "k--", lw=1.0, label="eta_f = eta_a (paper: cohesion takes over below)")
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     ax.set_xticks(range(len(ef)), [f"{f:g}" for f in ef])
     ax.set_yticks(range(len(ea)), [f"{a:g}" for a in ea])
     ax.set_xlabel("eta_f")
