@@ -121,8 +121,9 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
     ax.set_xlabel("eta_f")
     ax.set_ylabel("eta_a")
     ax.set_title(f"regime map (mu_g = {g:g})", fontsize=9)
-    fig.suptitle(f"snowjax sweep: rule {ds.attrs.get('rule')}, width {ds.attrs.get('width')}",
-                 fontsize=10)
+    rule = str(ds.attrs.get("rule"))
+    width = f", width {ds.attrs.get('width')}" if rule == "smooth" else ""
+    fig.suptitle(f"snowjax sweep: rule {rule}{width}", fontsize=10)
     from snowjax.plot import save_figure
 
     return save_figure(fig, path, dpi=110, tight=True)
