@@ -26,7 +26,7 @@ from snowjax.cli import fit_settings
 from snowjax.io import read_dataset
 
 TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"  # tests: seconds, not minutes
-base, spec = fit_settings(quick=True)  # fit_settings(quick=False): full size (hours on 2 cores)
+base, spec = fit_settings(quick=True)  # quick=False: full size (15 min or more on 2 cores)
 if TEST:
     spec = dataclasses.replace(spec, max_iter=2, pairs=1, curvature_pairs=5, spinup=0.5,
                                average=0.3)
@@ -90,9 +90,10 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
         nbf.v4.new_markdown_cell(
             "## The full-size result\n\n"
             f"`docs/fits/{which}_full.nc` holds the full-size fit of this profile (1329 disks, "
-            "hours on 2 cores; its command is in docs/RESULTS.md). Where a direction is "
-            "unconstrained, every `*_std` is infinite; `*_posterior_std` bounds that "
-            "direction by the fit's prior box (see `inversion.fit.partial_uncertainties`), "
+            "15 min on 2 cores from a steady state; its command is in docs/RESULTS.md). "
+            "Where a direction is unconstrained, every `*_std` is infinite; "
+            "`*_posterior_std` bounds that direction by the fit's prior box (see "
+            "`inversion.fit.partial_uncertainties`), "
             "and what the data fix is printed as combinations of the parameters with their "
             "stds (`inversion.directions.constrained_directions`)."),
         nbf.v4.new_code_cell(FULL_RESULT.replace("WHICH", which)),
