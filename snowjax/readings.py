@@ -48,7 +48,6 @@ TOLERANCE = 0.25
 QUANTITIES = ("slip_velocity", "surface_velocity")
 
 
-
 def parse_settings(items: list[str]) -> tuple[dict, dict]:
     """``--set`` items KEY=VALUE -> (Config changes, Params changes); numbers are parsed.
 
