@@ -81,7 +81,7 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     What the data alone fix is stated per direction, not per parameter
     (:func:`inversion.directions.constrained_directions`); ``docs/INVERSION.md`` says why.
 
-    Works on a fit file written before these variables existed (eta_bounds then (0.01, 100)).
+    Works on a fit file written before ``eta_bounds`` was stored (it is then (0.01, 100)).
     """
     stored = json.loads(ds.attrs["snowjax_fit"]) if "snowjax_fit" in ds.attrs else {}
     if mu_bounds is None:
