@@ -37,6 +37,7 @@ from inversion.uncertainty import (
     PARTIAL_DOC,
     location_covariance,
     partial_uncertainties,
+    physical_std,
 )
 from snowjax.plot import plot_fit
 
@@ -467,8 +468,15 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             updates, opt_state = jax.vmap(opt.update)(jnp.asarray(g), opt_state, u)
             u = jnp.where(jnp.asarray(done)[:, None], u, optax.apply_updates(u, updates))
             ds.attrs["completed_iterations"] = it + 1
-            ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
-                _time.perf_counter() - wall0)
+            elapsed = _time.perf_counter() - wall0
+            ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + elapsed
+            if "iteration_wall_time_s" not in ds:  # a file written before it was kept
+                ds["iteration_wall_time_s"] = (("iteration",), np.full(ds.sizes["iteration"],
+                                                                       np.nan))
+            ds["iteration_wall_time_s"].values[it] = elapsed
+            ds["iteration_wall_time_s"].attrs.update(
+                units="s", long_name="wall time of the iteration: simulation, compilation, "
+                                     "estimator, the previous iteration's file write")
             wall0 = _time.perf_counter()
             ds = _save_opt_state(ds, opt_state)
             # the next iterate, for resuming
@@ -476,7 +484,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if out is not None:
                 write_dataset(ds, out)
             th = to_physical(un, lo_hi)
-            log(f"iteration {it + 1}/{spec.max_iter}: " + "; ".join(
+            log(f"iteration {it + 1}/{spec.max_iter} ({elapsed:.0f} s): " + "; ".join(
                 f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.3f} at eta_a {th[s, 0]:.3g} "
                 f"eta_f {th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
                 for s in range(n_s)))
@@ -486,8 +494,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
         else:
+            ds.attrs["curvature_wall_time_s"] = _time.perf_counter() - wall0
             ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
-                _time.perf_counter() - wall0)  # the curvature batch included
+                ds.attrs["curvature_wall_time_s"])  # the curvature batch included
         ds.attrs["status"] = "complete"
     except KeyboardInterrupt:
         ds.attrs["status"] = "interrupted"
@@ -613,7 +622,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     v[np.ix_(fr, np.arange(fr.size))] = v_f
     jac = jacobian_diag(u_best, lo_hi)
     theta_best = to_physical(u_best, lo_hi)
-    curv_std = np.sqrt(var_u) * jac
+    curv_std = physical_std(u_best, np.sqrt(var_u), lo_hi)  # not linearised (issue 15)
     final_u = ds["u"].values[n - 1]
     spread = np.std(to_physical(final_u, lo_hi), axis=0, ddof=1) if final_u.shape[0] > 1 \
         else np.full(3, np.nan)
@@ -647,9 +656,12 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
     partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
-    for name, values in partial.items():
+    for name, doc in PARTIAL_DOC.items():
         for k, pname in enumerate(PARAMETERS):
-            ds[f"{pname}_{name}"] = ((), float(values[k]), {"long_name": PARTIAL_DOC[name]})
+            ds[f"{pname}_{name}"] = ((), float(partial[name][k]), {"long_name": doc})
+    for k, pname in enumerate(PARAMETERS):
+        ds[f"u_{pname}_posterior_std"] = ((), float(partial["u_posterior_std"][k]), {
+            "long_name": f"posterior std of u_{pname} (ln eta or logit mu_g) with the prior box"})
     ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
     ds.attrs["polished"] = int(polished)  # best = curvature-batch minimum (within 2 h of u*)
     try:
@@ -677,6 +689,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     log(f"what the data fix (u = ln eta_a, ln eta_f, logit mu_g): {fixed or 'nothing'}")
     if np.any(w_f <= 0):
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
-            ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g}"
-                      for k, nm in enumerate(PARAMETERS)))
+            ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g} "
+                      f"(95 % in {partial['posterior_lo'][k]:.3g} .. "
+                      f"{partial['posterior_hi'][k]:.3g})" for k, nm in enumerate(PARAMETERS)))
     return ds

@@ -43,7 +43,8 @@ if full.exists():
         part = partial_uncertainties(res)
         for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
             print(f"{name} = {float(res[name]):.3g}: std {float(res[name + '_std']):.2g}, "
-                  f"with the prior box {part['posterior_std'][k]:.2g}")
+                  f"with the prior box {part['posterior_std'][k]:.2g}, 95 % in "
+                  f"{part['posterior_lo'][k]:.3g} .. {part['posterior_hi'][k]:.3g}")
         print("what the data fix:", "; ".join(d.words() for d in constrained_directions(res)))
     png = full.with_suffix(".png")
     if png.exists():
@@ -92,7 +93,8 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             f"`docs/fits/{which}_full.nc` holds the full-size fit of this profile (1329 disks, "
             "15 min on 2 cores from a steady state; its command is in docs/RESULTS.md). "
             "Where a direction is unconstrained, every `*_std` is infinite; "
-            "`*_posterior_std` bounds that direction by the fit's prior box (see "
+            "`*_posterior_std` and the interval `*_posterior_lo` .. `*_posterior_hi` bound "
+            "that direction by the fit's prior box (see "
             "`inversion.fit.partial_uncertainties`), "
             "and what the data fix is printed as combinations of the parameters with their "
             "stds (`inversion.directions.constrained_directions`)."),

@@ -148,37 +148,98 @@ def test_constrained_directions_are_the_positive_fisher_modes_with_their_stds():
 def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_not():
     """The prior box in u: ln eta uniform over (0.01, 100), variance ln(1e4)^2 / 12 = 7.07;
     mu_g uniform over mu_bounds, the standard logistic in u, variance pi^2 / 3 = 3.29.
-    Posterior precision = Fisher (negative modes dropped) + prior precision."""
-    from inversion.uncertainty import prior_variance
+    Posterior precision = Fisher (negative modes dropped) + prior precision; the physical
+    figures are that Gaussian mapped through the coordinates (tested below), not linearised."""
+    from inversion.uncertainty import physical_interval, physical_std, prior_variance
 
     theta = (0.3, 2.0, 0.4)
-    jac = jacobian_diag(to_unconstrained(np.array(theta)))
-    prior = prior_variance((0.05, 1.0), (0.01, 100.0))
+    u = to_unconstrained(np.array(theta))
+    box = (0.01, 100.0)
+    prior = prior_variance((0.05, 1.0), box)
     np.testing.assert_allclose(prior, [np.log(1e4) ** 2 / 12, np.log(1e4) ** 2 / 12,
                                        np.pi ** 2 / 3], rtol=1e-12)
     # the logistic's variance, by sampling the uniform prior of mu_g through the logit
     mu = np.random.default_rng(0).uniform(0.05, 1.0, 400_000)
-    u = to_unconstrained(np.stack([np.ones_like(mu), np.ones_like(mu), mu], -1))[:, 2]
-    assert abs(np.var(u) / prior[2] - 1.0) < 0.02
+    ul = to_unconstrained(np.stack([np.ones_like(mu), np.ones_like(mu), mu], -1))[:, 2]
+    assert abs(np.var(ul) / prior[2] - 1.0) < 0.02
     # mu_g constrained (w = 400 along it), eta_a and eta_f not at all (w = 0, -1)
-    got = partial_uncertainties(_fisher_ds(np.diag([0.0, -1.0, 400.0]), theta))["posterior_std"]
-    np.testing.assert_allclose(got, np.sqrt([prior[0], prior[1], 1.0 / (400.0 + 1.0 / prior[2])])
-                               * jac, rtol=1e-10)
+    got = partial_uncertainties(_fisher_ds(np.diag([0.0, -1.0, 400.0]), theta))
+    sigma = np.sqrt([prior[0], prior[1], 1.0 / (400.0 + 1.0 / prior[2])])
+    np.testing.assert_allclose(got["u_posterior_std"], sigma, rtol=1e-10)
+    np.testing.assert_allclose(got["posterior_std"], physical_std(u, sigma, eta_bounds=box),
+                               rtol=1e-12)
+    np.testing.assert_allclose(got["posterior_lo"], physical_interval(u, sigma, eta_bounds=box)[0],
+                               rtol=1e-12)
+    # the flat eta directions span most of the box (in ln: 0.86 of it); mu_g's is tight
+    for k in range(2):
+        assert math.log(got["posterior_hi"][k] / got["posterior_lo"][k]) > 0.8 * math.log(1e4)
+    assert got["posterior_hi"][2] - got["posterior_lo"][2] < 0.1
     # the flat direction mixes ln eta_a and mu_g: mu_g's std then grows toward the box's
     c, s = np.cos(0.3), np.sin(0.3)
     r = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # rotates the eta_a-mu_g plane
     mixed = partial_uncertainties(_fisher_ds(r @ np.diag([0.0, 25.0, 400.0]) @ r.T, theta))
     full = np.linalg.inv(r @ np.diag([0.0, 25.0, 400.0]) @ r.T + np.diag(1.0 / prior))
-    np.testing.assert_allclose(mixed["posterior_std"], np.sqrt(np.diag(full)) * jac, rtol=1e-10)
-    assert got[2] < mixed["posterior_std"][2] < np.sqrt(prior[2]) * jac[2]
-    # a fixed parameter gets 0
+    np.testing.assert_allclose(mixed["u_posterior_std"], np.sqrt(np.diag(full)), rtol=1e-10)
+    assert got["u_posterior_std"][2] < mixed["u_posterior_std"][2] < np.sqrt(prior[2])
+    assert got["posterior_std"][2] < mixed["posterior_std"][2]
+    # a fixed parameter gets 0, and an interval of one point
     got = partial_uncertainties(_fisher_ds(np.array([[16.0]]), theta, free=(2,)))
     assert got["posterior_std"][0] == 0.0 and got["posterior_std"][1] == 0.0
-    # where the full std is finite (it holds the minimum's placement noise), it stands
+    assert got["posterior_lo"][0] == got["posterior_hi"][0] == pytest.approx(theta[0])
+    # where the full std is finite (it holds the minimum's placement noise), it stands, and
+    # the interval is its u_*_std mapped
     ds = _fisher_ds(np.diag([0.0, -1.0, 400.0]), theta)
-    ds["mu_g_std"] = ((), 0.3)
-    got = partial_uncertainties(ds)["posterior_std"]
-    assert got[2] == 0.3 and got[0] == pytest.approx(np.sqrt(prior[0]) * jac[0], rel=1e-10)
+    ds["mu_g_std"], ds["u_mu_g_std"] = ((), 0.3), ((), 0.9)
+    got = partial_uncertainties(ds)
+    assert got["posterior_std"][2] == 0.3 and got["u_posterior_std"][2] == 0.9
+    assert got["posterior_std"][0] == pytest.approx(
+        physical_std(u, np.sqrt(prior), eta_bounds=box)[0], rel=1e-12)
+
+
+def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
+    """u ~ N(m, s^2) per coordinate. eta = e^u is log-normal: std e^m e^{s^2/2} sqrt(e^{s^2}
+    - 1). As s -> 0 both figures tend to the delta method. The logit-normal mu_g, the
+    truncated log-normal and the intervals' 95.4 % are checked by sampling. The bug they fix
+    (full-size twin, 2026-12-21): eta_a = 0.30 with sigma 1.94 in ln, truth 2.0, reported
+    0.30 +- 0.58 by the delta method, 2.9 of its sigma from the truth."""
+    from inversion.uncertainty import physical_interval, physical_std
+
+    theta = np.array([0.3, 2.0, 0.4])
+    u = to_unconstrained(theta)
+    box = (0.01, 100.0)
+    for s in (1.94, 0.7):
+        want = theta[:2] * math.exp(s * s / 2) * math.sqrt(math.expm1(s * s))
+        np.testing.assert_allclose(physical_std(u, np.full(3, s))[:2], want, rtol=1e-12)
+    for s in (1e-7, 1e-4):
+        np.testing.assert_allclose(physical_std(u, np.full(3, s)), jacobian_diag(u) * s,
+                                   rtol=3 * s)
+        lo, hi = physical_interval(u, np.full(3, s), eta_bounds=box)
+        np.testing.assert_allclose((hi - lo) / 4.0, jacobian_diag(u) * s, rtol=3 * s)
+    assert physical_std(u, np.array([0.0, np.inf, 1.0]))[:2].tolist() == [0.0, math.inf]
+    # by sampling: the logit-normal, the truncated log-normal, the intervals' mass
+    rng = np.random.default_rng(1)
+    sigma = np.array([1.94, 3.0, 1.5])
+    z = u + sigma * rng.standard_normal((1_000_000, 3))
+    inside = (z[:, :2] > math.log(box[0])) & (z[:, :2] < math.log(box[1]))
+    th = to_physical(z)
+    got = physical_std(u, sigma, eta_bounds=box)
+    assert got[2] == pytest.approx(th[:, 2].std(), rel=0.005)
+    for k in range(2):
+        assert got[k] == pytest.approx(th[inside[:, k], k].std(), rel=0.02)
+    lo, hi = physical_interval(u, sigma, eta_bounds=box)
+    assert np.all(lo > [0.01, 0.01, 0.05]) and np.all(hi < [100.0, 100.0, 1.0])
+    for k in range(3):
+        ok = inside[:, k] if k < 2 else np.ones(len(z), bool)
+        frac = np.mean((th[ok, k] >= lo[k]) & (th[ok, k] <= hi[k]))
+        assert frac == pytest.approx(0.9545, abs=0.002)
+    # the bug's numbers: the linearisation misses the truth at 2 sigma, the mapped law does not
+    miss = 2.0 - 0.30
+    lin = 0.30 * 1.94
+    assert miss > 2.0 * lin
+    um = to_unconstrained(np.array([0.30, 1.0, 0.5]))
+    assert miss < 2.0 * physical_std(um, np.array([1.94, 0.0, 0.0]), eta_bounds=box)[0]
+    lo, hi = physical_interval(um, np.array([1.94, 0.0, 0.0]), eta_bounds=box)
+    assert lo[0] < 2.0 < hi[0]
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -259,7 +320,7 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
                 continue
             if var.startswith(f"{name}_"):
                 miss = abs(float(ds[name]) - TRUTH[k])
-            elif var == f"u_{name}_std":
+            elif var.startswith(f"u_{name}_"):
                 miss = abs(u_best[k] - u_truth[k])
             else:
                 continue
@@ -267,7 +328,11 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
             if np.isfinite(value):
                 claims += 1
                 assert miss <= 2.0 * value, f"{var} = {value:.3g} misses the truth by {miss:.3g}"
-    assert claims >= 3  # at least the three posteriors were checked
+    assert claims >= 6  # at least the three posteriors, in theta and in u, were checked
+    # and the posterior interval (the figure to quote for a wide law) holds the truth
+    for k, name in enumerate(PARAMETERS):
+        lo, hi = float(ds[f"{name}_posterior_lo"]), float(ds[f"{name}_posterior_hi"])
+        assert lo <= TRUTH[k] <= hi, f"{name}: truth {TRUTH[k]} outside {lo:.3g} .. {hi:.3g}"
     constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
     assert constrained.size >= 1  # something is claimed
     # what the fit reports as fixed (data, placement and start spread) covers the truth at 2
@@ -287,6 +352,12 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     loss = ds["loss"].values[:n]
     assert np.all(np.nanmin(loss[1:], axis=0) < loss[0]), loss
     assert "twin experiment" in ds.attrs["profile_source"]
+    # the wall time is kept per iteration and for the curvature batch, and they add up
+    per = ds["iteration_wall_time_s"].values[:n]
+    assert np.all(per > 0) and np.all(np.isnan(ds["iteration_wall_time_s"].values[n:]))
+    assert float(ds.attrs["curvature_wall_time_s"]) > 0
+    assert per.sum() + float(ds.attrs["curvature_wall_time_s"]) == pytest.approx(
+        float(ds.attrs["wall_time_s"]), rel=1e-9)
     yf = ds["fit_height"].values  # the fitted profile is stored (the bin at y = 0 is empty)
     assert np.all(np.isfinite(ds["fit_velocity"].values[(yf > 0.1) & (yf <= 0.5)]))
 
