@@ -388,6 +388,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             opt_state = _load_opt_state(ds, opt_state)
             if ds.attrs["status"] == "complete":
                 if not redo_curvature:
+                    if log is not None:
+                        log(f"fit: {out} is a complete fit, nothing to run (another --out, or "
+                            "deleting it, fits again)")
                     return ds
                 first, redoing = spec.max_iter, True  # straight to the curvature batch
                 # keep what the iterations wrote (the variables of an empty fit file, the
@@ -403,6 +406,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     if ds is None:
         ds = _empty(spec, base, profile, spec.max_iter)
         ds.attrs["initial_state"] = initial_source
+    if first and not redoing and log is not None:
+        log(f"fit: resuming {out} after iteration {first}")
     ev = Evaluator(profile, base, spec, column=column)
     start_states = None if initial is None else ev.warm_states(initial, n_s * 2 * k_p)
     log = log or (lambda msg: None)

@@ -409,8 +409,10 @@ def test_fit_file_is_resumable_and_refuses_other_settings(twin):
     ds, profile, spec, base, column, out = twin
     from snowjax.io import read_dataset
 
-    again = fit(profile, base, spec, out=out, column=column)  # complete: returned as is
+    said = []
+    again = fit(profile, base, spec, out=out, column=column, log=said.append)  # returned as is
     assert float(again["mu_g"]) == float(ds["mu_g"])
+    assert len(said) == 1 and "complete fit, nothing to run" in said[0]
     on_disk = read_dataset(out)
     n = int(on_disk.attrs["completed_iterations"])
     assert np.all(np.isfinite(on_disk["loss"].values[:n]))
@@ -439,7 +441,9 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     cut["converged"].values[n - 2] = 1  # every start stopped at iteration n - 1
     cut["loss"].values[n - 1] = np.nan  # the iteration after it never ran
     write_dataset(cut, tmp_path / "cut.nc")
-    done = fit(profile, base, spec, out=tmp_path / "cut.nc", column=column)
+    said = []
+    done = fit(profile, base, spec, out=tmp_path / "cut.nc", column=column, log=said.append)
+    assert said[0] == f"fit: resuming {tmp_path / 'cut.nc'} after iteration {n - 1}"
     assert done.attrs["status"] == "complete"
     assert int(done.attrs["completed_iterations"]) == n - 1
     assert np.all(np.isnan(done["loss"].values[n - 1]))  # nothing was simulated after the stop
