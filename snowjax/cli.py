@@ -17,6 +17,16 @@ import typer
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="snowjax: differentiable 2D DEM of dense snow avalanches.")
 
+
+
+@app.callback()
+def _every_command():
+    """snowjax: differentiable 2D DEM of dense snow avalanches."""
+    from .cache import enable_compilation_cache
+
+    enable_compilation_cache()  # the next command starts without recompiling (snowjax.cache)
+
+
 QUICK_CONFIG = dict(length=0.96, height=0.8)
 QUICK_TIMES = dict(t_min=1.0, t_max=3.0, record_duration=1.0, steady_window=1.0)
 

@@ -16,7 +16,10 @@ import numpy as np
 from . import coarse_grain as cg
 from .params import Config
 
-__all__ = ["ProfileSet", "coarse_grain_frames", "TimeProfiles"]
+__all__ = ["ProfileSet", "coarse_grain_frames", "TimeProfiles", "GRID_ROWS_BUCKET"]
+
+GRID_ROWS_BUCKET = 8
+"""Rows of :func:`coarse_grain_frames`' grid are computed in multiples of this (recompiles)."""
 
 
 class ProfileSet(NamedTuple):
@@ -67,15 +70,23 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     Velocity, stress, pressure and bonds use the paper's 2D grid; density and volume fraction
     use the mass-conserving cell average (see the comment below).
     """
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *_same_pair_count(frames))
-    top = float(jnp.max(stacked.positions[..., 1])) + cfg.r_max
+    # stacked on the host: a jitted stack would compile once per leaf shape
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
+                                     *_same_pair_count(frames))
+    top = float(np.max(stacked.positions[..., 1])) + cfg.r_max
     y_grid, dx, h = cg.default_grid(top, cfg.r_mean)
-    pr = cg.profiles(stacked, cfg.length, y_grid, dx, h)
+    ny = y_grid.size
+    # The grid's row count is static in the compiled coarse-graining, and it follows the flow
+    # top: computed on a grid rounded up to GRID_ROWS_BUCKET rows and cut back, one compiled
+    # version serves every top within a bucket. A row's values do not depend on the rows
+    # above it, and the flow height lies below the cut (the added rows hold no disks).
+    y_big = np.arange(-(-ny // GRID_ROWS_BUCKET) * GRID_ROWS_BUCKET) * dx
+    pr = cg.profiles(stacked, cfg.length, y_big, dx, h)
     # Density and volume fraction from the mass-conserving variant (kernel averaged exactly over
     # x and over each y cell): point samples of a kernel narrower than the grid spacing alias
     # the layering next to the ground (the 2D-grid volume fraction exceeded 1 there).
-    cons = cg.profiles(stacked, cfg.length, y_grid, dx, h, x_averaged=True, y_binned=True)
-    a = lambda x: np.asarray(x, dtype=float)  # noqa: E731
+    cons = cg.profiles(stacked, cfg.length, y_big, dx, h, x_averaged=True, y_binned=True)
+    a = lambda x: np.asarray(x, dtype=float)[:ny]  # noqa: E731
     st = a(pr.stress)
     return ProfileSet(
         height=a(pr.y), velocity=a(pr.velocity_x), velocity_std=a(pr.velocity_x_std),
@@ -86,6 +97,7 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
         bond_fraction=a(pr.bond_fraction), bond_density=a(pr.bond_density),
         flow_height=float(pr.flow_height),
     )
+
 
 
 class TimeProfiles:

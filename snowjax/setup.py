@@ -9,12 +9,14 @@ Start options (``Start``):
 
 from __future__ import annotations
 
+from importlib.metadata import version
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import cache, packing
 from .packing import pack_column
 from .params import Config, ParameterError
 from .space import strip
@@ -41,20 +43,37 @@ class Column(NamedTuple):
 
 
 def build_column(config: Config, seed: int = 0) -> Column:
-    """Pack the flowing disks (growth and relaxation) above a row of fixed ground disks."""
-    # jax-md (used by the packer) relies on implicit rank promotion internally
-    with jax.numpy_rank_promotion("allow"):
-        packed = pack_column(
-            config.n_particles, config.length, config.height, config.r_min, config.r_max,
-            config.volume_fraction, config.ground_radius, seed, dtype=jnp.dtype(config.dtype),
-        )
-    pos = np.concatenate([np.asarray(packed.positions), np.asarray(packed.ground_positions)])
-    radii = np.concatenate([np.asarray(packed.radii), np.asarray(packed.ground_radii)])
-    n_mobile = int(np.asarray(packed.radii).shape[0])
+    """Pack the flowing disks (growth and relaxation) above a row of fixed ground disks.
+
+    The packing is kept in the on-disk cache (:mod:`snowjax.cache`): a second call with the
+    same geometry, seed and code reads it back instead of packing again.
+
+    Example::
+
+        col = build_column(Config(), seed=1)  # col.position [N, 2] m, col.n_mobile
+    """
+    args = (config.n_particles, config.length, config.height, config.r_min, config.r_max,
+            config.volume_fraction, config.ground_radius, seed)
+    key = cache.entry_key("packing", {"args": args, "dtype": str(jnp.dtype(config.dtype)),
+                                      "jax_md": version("jax-md")}, modules=(packing,))
+    hit = cache.load(key)
+    if hit is None:
+        # jax-md (used by the packer) relies on implicit rank promotion internally
+        with jax.numpy_rank_promotion("allow"):
+            packed = pack_column(*args, dtype=jnp.dtype(config.dtype))
+        hit = {"positions": np.asarray(packed.positions),
+               "ground_positions": np.asarray(packed.ground_positions),
+               "radii": np.asarray(packed.radii), "ground_radii": np.asarray(packed.ground_radii),
+               "achieved_volume_fraction": np.asarray(float(packed.achieved_volume_fraction)),
+               "max_overlap": np.asarray(float(packed.max_overlap))}
+        cache.store(key, hit)
+    pos = np.concatenate([hit["positions"], hit["ground_positions"]])
+    radii = np.concatenate([hit["radii"], hit["ground_radii"]])
+    n_mobile = int(hit["radii"].shape[0])
     mobile = np.arange(radii.shape[0]) < n_mobile
     system = make_system(radii, mobile, config)
-    return Column(system, pos, n_mobile, float(packed.achieved_volume_fraction),
-                  float(packed.max_overlap), seed)
+    return Column(system, pos, n_mobile, float(hit["achieved_volume_fraction"]),
+                  float(hit["max_overlap"]), seed)
 
 
 def initial_velocity(position, mobile, start: Start, config: Config):

@@ -7,15 +7,25 @@ Every XLA CPU executable holds about three memory maps of JIT code while JAX cac
 suite compiles a few thousand of them, and one process running all of it passed Linux's default
 limit of 65530 maps (``vm.max_map_count``): the next compile then segfaulted (CI exit 139,
 twice). Clearing JAX's caches after each test module releases them.
+
+The on-disk cache of packings (``snowjax.cache``) points at a fresh folder per test process:
+the suite never reads a developer's cache, and repeated packings within a process are read
+back.
 """
 
+import atexit
 import gc
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+os.environ["SNOWJAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="snowjax-test-cache-")
+atexit.register(shutil.rmtree, os.environ["SNOWJAX_CACHE_DIR"], True)
 
 
 @pytest.fixture(autouse=True, scope="module")

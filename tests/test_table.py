@@ -163,6 +163,38 @@ def test_a_bonded_pair_that_leaves_the_table_is_flagged_not_dropped():
     assert int(sim.rebuild_fn(plain._replace(position=apart.position)).error) == 0
 
 
+def test_the_bucketed_grid_gives_the_exact_grids_profiles_and_compiles_once_per_bucket(
+        monkeypatch):
+    """coarse_grain_frames computes on a grid rounded up to GRID_ROWS_BUCKET rows and cuts it
+    back. The profiles equal those of the exact grid (a bucket of 1 row), and eight flow tops
+    one row apart (eight row counts) compile at most two buckets x two variants, not 16."""
+    import snowjax.recording as rec
+    from snowjax import coarse_grain as cg
+    from snowjax.recording import ProfileSet
+    from snowjax.run import coarse_grain_frames, snapshot
+
+    cfg, system, pos, vel, params = _column()
+    rule = ExactRule()
+    sim = simulator(system, cfg, rule)
+    f = jax.jit(lambda s: snapshot(s, system, params, cfg, rule))(sim.init_fn(pos, vel))
+    monkeypatch.setattr(rec, "GRID_ROWS_BUCKET", 1)
+    exact = coarse_grain_frames([f, f], cfg)
+    monkeypatch.setattr(rec, "GRID_ROWS_BUCKET", 8)
+    bucketed = coarse_grain_frames([f, f], cfg)
+    for name in ProfileSet._fields:
+        np.testing.assert_allclose(getattr(bucketed, name), getattr(exact, name), rtol=1e-12,
+                                   atol=0.0, equal_nan=True, err_msg=name)
+    assert np.nanmax(exact.velocity) > 0 and exact.flow_height > 0
+    top = int(np.argmax(np.asarray(f.positions)[:, 1]))
+    dy = 2.0 * cfg.r_mean
+    before, rows = cg._profiles._cache_size(), set()
+    for k in range(8):  # the highest disk k rows higher: the grid grows by k rows
+        g = f._replace(positions=f.positions.at[top, 1].add(k * dy))
+        rows.add(coarse_grain_frames([g, g], cfg).height.size)
+    assert len(rows) == 8
+    assert cg._profiles._cache_size() - before <= 4
+
+
 def test_frames_of_two_table_sizes_coarse_grain_as_one():
     """A reallocation during the recording makes later frames longer: the profiles do not
     depend on how many empty slots a frame carries."""

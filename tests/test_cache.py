@@ -1,0 +1,90 @@
+"""The on-disk cache of packed columns: a hit equals a fresh packing, and a miss, a corrupt
+entry or a disabled cache still gives the right column."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import snowjax.setup as setup
+from snowjax import cache, packing
+from snowjax.params import Config
+from snowjax.setup import build_column
+
+CFG = Config(length=0.8, height=0.6, dtype="float64")
+
+
+def _same(a, b):
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(np.asarray(a.system.radius), np.asarray(b.system.radius))
+    assert (a.n_mobile, a.packing_volume_fraction, a.packing_max_overlap) == (
+        b.n_mobile, b.packing_volume_fraction, b.packing_max_overlap)
+
+
+@pytest.fixture
+def isolated(tmp_path, monkeypatch):
+    monkeypatch.setenv("SNOWJAX_CACHE_DIR", str(tmp_path))
+    return tmp_path
+
+
+def test_a_second_build_reads_the_packing_back_and_equals_a_fresh_one(isolated, monkeypatch):
+    fresh = build_column(CFG, seed=3)
+    assert len(list(isolated.glob("packing-*.npz"))) == 1
+
+    def no_packing(*a, **k):
+        raise AssertionError("packed again despite the cache")
+
+    monkeypatch.setattr(setup, "pack_column", no_packing)
+    _same(build_column(CFG, seed=3), fresh)
+    with pytest.raises(AssertionError, match="packed again"):  # another seed is another entry
+        build_column(CFG, seed=4)
+
+
+def test_a_corrupt_entry_is_recomputed_with_a_warning(isolated):
+    fresh = build_column(CFG, seed=3)
+    (entry,) = isolated.glob("packing-*.npz")
+    entry.write_bytes(b"not an npz file")
+    with pytest.warns(UserWarning, match="unreadable"):
+        again = build_column(CFG, seed=3)
+    _same(again, fresh)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _same(build_column(CFG, seed=3), fresh)  # rewritten: read back without a warning
+
+
+def test_off_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv("SNOWJAX_CACHE_DIR", "off")
+    assert cache.cache_dir() is None
+    assert cache.load("packing-x") is None
+    cache.store("packing-x", {"a": np.zeros(2)})
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_key_follows_the_arguments_and_the_code():
+    k = cache.entry_key("packing", {"seed": 0}, modules=(packing,))
+    assert k == cache.entry_key("packing", {"seed": 0}, modules=(packing,))
+    assert k != cache.entry_key("packing", {"seed": 1}, modules=(packing,))
+    assert k != cache.entry_key("packing", {"seed": 0}, modules=(packing, cache))
+    assert k.startswith("packing-")
+
+
+def test_the_command_line_keeps_compiled_programs_in_the_cache(tmp_path, monkeypatch):
+    """Every snowjax command points JAX's compilation cache at <cache>/jax, unless the user's
+    JAX_COMPILATION_CACHE_DIR says otherwise or the cache is off. (Nothing is compiled here:
+    JAX reads the setting at its first compile.)"""
+    import jax
+
+    old = jax.config.jax_compilation_cache_dir
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("SNOWJAX_CACHE_DIR", str(tmp_path))
+    try:
+        assert cache.enable_compilation_cache() == tmp_path / "jax"
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jax")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache.enable_compilation_cache() == tmp_path / "mine"
+    assert jax.config.jax_compilation_cache_dir == old  # left to JAX, which reads the variable
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("SNOWJAX_CACHE_DIR", "off")
+    assert cache.enable_compilation_cache() is None
