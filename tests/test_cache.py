@@ -88,3 +88,22 @@ def test_the_command_line_keeps_compiled_programs_in_the_cache(tmp_path, monkeyp
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
     monkeypatch.setenv("SNOWJAX_CACHE_DIR", "off")
     assert cache.enable_compilation_cache() is None
+
+
+def test_a_command_compiles_through_the_cache_without_a_warning(tmp_path):
+    """JAX reads the cache at every compile and needs ``filelock`` for the size bound: a
+    missing package shows as a warning per compile (seen 2026-12-21), so warnings fail here."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import warnings; warnings.simplefilter('error'); import jax\n"
+            "from snowjax.cache import enable_compilation_cache\n"
+            "print(enable_compilation_cache())\n"
+            "print(float(jax.jit(lambda x: x * 2.0 + 1.0)(3.0)))\n")
+    env = {**os.environ, "SNOWJAX_CACHE_DIR": str(tmp_path)}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    out = subprocess.run([sys.executable, "-W", "error", "-c", code], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [str(tmp_path / "jax"), "7.0"]
