@@ -294,8 +294,10 @@ TWO_DEVICES = textwrap.dedent("""
 def test_batch_split_over_two_host_devices_matches_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                SNOWJAX_TESTS=ROOT, JAX_PLATFORMS="cpu")
+    # a hang guard, not a speed check: alone it takes 166 s (2026-12-21); beside the other
+    # test worker and a fit on the same two cores it ran past 300 s
     out = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True,
-                         text=True, timeout=300, cwd=ROOT)
+                         text=True, timeout=900, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["devices"] == 2
