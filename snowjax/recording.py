@@ -99,7 +99,6 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     )
 
 
-
 class TimeProfiles:
     """Profiles through time: every ``window`` snapshots coarse-grained on one fixed grid.
 
