@@ -272,7 +272,7 @@ def _native_differentiable(state: State, params, ctx: _Context):
     out_types += [jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), dtype)]
     # The state's arrays are updated in place (the kernel reads each slot and disk before it
     # writes it), so a loop carries them without a copy per step. Under vmap every input gets
-    # the batch axes and the kernel runs the members one after the other.
+    # the batch axes and the kernel runs the members on native.threads() threads.
     alias = {0: 0, 1: 1, 2: 2, 3: 3, 12: 4, 13: 5, 14: 6, 15: 7, 16: 8}
     call = jax.ffi.ffi_call(native.TARGET, out_types, vmap_method="broadcast_all",
                             input_output_aliases=alias)
@@ -293,7 +293,7 @@ def _native_differentiable(state: State, params, ctx: _Context):
                interval=np.int64(config.formation_interval),
                rule=np.int64(isinstance(ctx.rule, SmoothRule)),
                nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP),
-               n_bands=np.int64(ctx.n_bands))
+               n_bands=np.int64(ctx.n_bands), threads=np.int64(native.threads()))
     return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype), out[10])
 
 

@@ -11,6 +11,10 @@ twice). Clearing JAX's caches after each test module releases them.
 The on-disk cache of packings (``snowjax.cache``) points at a fresh folder per test process:
 the suite never reads a developer's cache, and repeated packings within a process are read
 back.
+
+The native kernel runs a batch's members on one thread per test process
+(``SNOWJAX_KERNEL_THREADS=1`` unless set): ``pytest -n 2`` already keeps both cores busy, and a
+member's result does not depend on the count (tests/test_native.py checks 1, 2 and 5).
 """
 
 import atexit
@@ -26,6 +30,7 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 os.environ["SNOWJAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="snowjax-test-cache-")
 atexit.register(shutil.rmtree, os.environ["SNOWJAX_CACHE_DIR"], True)
+os.environ.setdefault("SNOWJAX_KERNEL_THREADS", "1")
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -207,10 +207,14 @@ def test_the_native_rebuild_equals_the_xla_build_and_remap_bit_for_bit(length, d
     assert lost >= 1 and overflow >= 1  # both outcomes were exercised
 
 
-def test_a_batch_steps_each_member_as_alone_through_the_in_place_kernel():
-    # the kernel runs the members of a batch one after the other and updates the state in
-    # place; a batch with a shared (unbatched) state and one with batched states must both
-    # equal the members stepped alone, and the inputs must stay intact
+@pytest.mark.parametrize("threads", ["1", "2", "5"])
+def test_a_batch_steps_each_member_as_alone_through_the_in_place_kernel(threads, monkeypatch):
+    # the kernel runs the members of a batch on native.threads() threads (5: more threads
+    # than members) and updates the state in place; a batch with a shared (unbatched) state
+    # and one with batched states must both equal the members stepped alone, bit for bit, and
+    # the inputs must stay intact
+    monkeypatch.setenv(native.THREADS_ENV, threads)
+    assert native.threads() == int(threads)
     cfg, system, pos, vel, params = _column()
     sim = simulator(system, cfg.replace(step_kernel="native"), ExactRule())
     st = sim.init_fn(pos, vel)
@@ -231,3 +235,10 @@ def test_a_batch_steps_each_member_as_alone_through_the_in_place_kernel():
         np.testing.assert_array_equal(batched.velocity[k], alone.velocity)
         np.testing.assert_array_equal(batched.history.shear[k], alone.history.shear)
     assert not np.array_equal(batched.velocity[0], batched.velocity[2])
+
+
+@pytest.mark.parametrize("raw", ["0", "-2", "two"])
+def test_a_bad_thread_count_is_refused(raw, monkeypatch):
+    monkeypatch.setenv(native.THREADS_ENV, raw)
+    with pytest.raises(ValueError, match="SNOWJAX_KERNEL_THREADS must be a positive integer"):
+        native.threads()

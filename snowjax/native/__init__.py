@@ -27,8 +27,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["PARAM_FIELDS", "REBUILD_TARGET", "TARGET", "available", "build_error",
-           "library_path"]
+__all__ = ["PARAM_FIELDS", "REBUILD_TARGET", "TARGET", "THREADS_ENV", "available",
+           "build_error", "library_path", "threads"]
 
 TARGET = "snowjax_step"
 """The FFI target name of the step kernel."""
@@ -41,11 +41,14 @@ PARAM_FIELDS = ("youngs_modulus", "bond_youngs_modulus", "stiffness_ratio", "fri
                 "bond_strength", "shear_strength_ratio", "gravity_x", "gravity_y", "width")
 """Order of the kernel's parameter vector (``enum P`` in step.cc)."""
 
+THREADS_ENV = "SNOWJAX_KERNEL_THREADS"
+"""Environment variable that sets :func:`threads`."""
+
 _SOURCES = tuple(Path(__file__).with_name(f) for f in ("step.cc", "rebuild.cc"))
 # no FMA contraction (XLA's CPU step has none); no trapping math and OpenMP SIMD so that the
 # branch-free loops vectorise; values as in IEEE arithmetic otherwise (no -ffast-math)
 _FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
-          "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC")
+          "-fopenmp-simd", "-std=c++17", "-pthread", "-shared", "-fPIC")
 _state: dict = {}
 
 
@@ -110,6 +113,35 @@ def available() -> bool:
         except Exception as exc:  # noqa: BLE001 - any failure means: use the XLA step
             _state.update(ok=False, error=f"{type(exc).__name__}: {exc}")
     return _state["ok"]
+
+
+def threads() -> int:
+    """Threads the step kernel runs a batch's members on (one member per thread at a time).
+
+    ``$SNOWJAX_KERNEL_THREADS`` when set, else the cores this process may use divided by the
+    host CPU devices (so ``--cpu-devices 2`` on 2 cores gives each device's kernel one
+    thread). A member's arithmetic does not depend on it.
+
+    Example::
+
+        native.threads()  # 2 on a 2-core machine with one host device
+    """
+    import jax
+
+    raw = os.environ.get(THREADS_ENV)
+    if raw is not None:
+        try:
+            value = int(raw)
+        except ValueError:
+            value = 0
+        if value < 1:
+            raise ValueError(f"${THREADS_ENV} must be a positive integer, got {raw!r}")
+        return value
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, len(jax.devices("cpu"))))
 
 
 def build_error() -> str | None:

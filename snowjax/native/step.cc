@@ -5,10 +5,17 @@
 // ends). It differs from the XLA step only in rounding: the order of the per-disk sums, and
 // reciprocals where the XLA step divides. Loops are branch-free so that GCC vectorises them.
 // tests/test_native.py checks both steps against each other; the layout: docs/PERFORMANCE.md.
+#include <pthread.h>
+
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <condition_variable>
 #include <cstdint>
 #include <cstring>
+#include <functional>
+#include <mutex>
+#include <thread>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -108,6 +115,78 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
   const T pairs = T(2) * r_mobile > r_mobile + r_fixed ? T(2) * r_mobile : r_mobile + r_fixed;
   return pairs + adj;
 }
+
+// A persistent pool of worker threads for the batch's members: Run(count, threads, fn) calls
+// fn(m) for every m < count on the caller and threads - 1 workers, members taken in turn from
+// a shared counter. Each member's arithmetic is the same whichever thread runs it, so the
+// results do not depend on the thread count. One parallel call at a time; a forked child
+// (Dask, multiprocessing) gets a fresh pool, since the parent's threads do not exist there.
+class Pool {
+ public:
+  static Pool& Get() {
+    static std::once_flag once;
+    std::call_once(once, [] { pthread_atfork(nullptr, nullptr, [] { instance_ = nullptr; }); });
+    if (instance_ == nullptr) instance_ = new Pool();  // the old one (if forked) is left alone
+    return *instance_;
+  }
+
+  void Run(int64_t count, int64_t threads, const std::function<void(int64_t)>& fn) {
+    threads = std::min<int64_t>(threads, count);
+    if (threads <= 1) {
+      for (int64_t m = 0; m < count; ++m) fn(m);
+      return;
+    }
+    std::lock_guard<std::mutex> one_call(call_);
+    {
+      std::lock_guard<std::mutex> g(m_);
+      while (int64_t(workers_.size()) < threads - 1) {
+        const int64_t id = int64_t(workers_.size());
+        workers_.emplace_back([this, id] { Work(id); });
+        workers_.back().detach();
+      }
+      fn_ = &fn;
+      count_ = count;
+      next_.store(0);
+      helpers_ = threads - 1;
+      pending_ = threads - 1;
+      ++generation_;
+    }
+    wake_.notify_all();
+    Drain();
+    std::unique_lock<std::mutex> l(m_);
+    done_.wait(l, [this] { return pending_ == 0; });
+    fn_ = nullptr;
+  }
+
+ private:
+  void Drain() {
+    for (int64_t m = next_.fetch_add(1); m < count_; m = next_.fetch_add(1)) (*fn_)(m);
+  }
+
+  void Work(int64_t id) {
+    uint64_t seen = 0;
+    for (;;) {
+      {
+        std::unique_lock<std::mutex> l(m_);
+        wake_.wait(l, [&] { return generation_ != seen; });
+        seen = generation_;
+        if (id >= helpers_) continue;  // not needed in this call
+      }
+      Drain();
+      std::lock_guard<std::mutex> g(m_);
+      if (--pending_ == 0) done_.notify_one();
+    }
+  }
+
+  static inline Pool* instance_ = nullptr;
+  std::mutex call_, m_;
+  std::condition_variable wake_, done_;
+  std::vector<std::thread> workers_;
+  const std::function<void(int64_t)>* fn_ = nullptr;
+  int64_t count_ = 0, helpers_ = 0, pending_ = 0;
+  uint64_t generation_ = 0;
+  std::atomic<int64_t> next_{0};
+};
 
 template <typename T, bool SMOOTH, bool BOND_DASHPOT>
 int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, const T* vel,
@@ -349,11 +428,13 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     double dt, double length,
                     double max_overlap, double moment_factor, int64_t ball, int64_t bond_dashpot,
                     int64_t dp_mode, int64_t after_breakage, int64_t interval, int64_t rule,
-                    int64_t nan_bit, int64_t overlap_bit, int64_t n_bands) {
+                    int64_t nan_bit, int64_t overlap_bit, int64_t n_bands,
+                    int64_t threads) {
   const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
                   after_breakage, interval, rule, nan_bit, overlap_bit, n_bands};
-  // Leading axes are members (vmap_method="broadcast_all": every input has them), run one
-  // after the other; each member's arrays are contiguous.
+  // Leading axes are members (vmap_method="broadcast_all": every input has them), each
+  // member's arrays contiguous; they run on `threads` threads (Pool), one after the other when
+  // threads is 1.
   const auto pd = pos.dimensions(), nd = nbr.dimensions();
   if (pd.size() < 2 || pd[pd.size() - 1] != 2) return ffi::Error::InvalidArgument("pos must be [..., N, 2]");
   if (nd.size() != pd.size()) return ffi::Error::InvalidArgument("nbr must be [..., K, R]");
@@ -361,6 +442,7 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
   for (size_t d = 0; d + 2 < pd.size(); ++d) members *= pd[d];
   const int64_t n = pd[pd.size() - 2], K = nd[nd.size() - 2], R = nd[nd.size() - 1];
   if (n_bands < 1) return ffi::Error::InvalidArgument("n_bands must be positive");
+  if (threads < 1) return ffi::Error::InvalidArgument("threads must be positive");
   if (members < 1) return ffi::Error::Success();
   const int64_t slots = K * R;
   auto per = [&](const auto& buf, int64_t size) { return buf.element_count() == members * size; };
@@ -376,7 +458,7 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
     // the rule and the bonded dashpot as template arguments: no select computes both sides
     auto step_fn = o.rule == 0 ? (o.bond_dashpot ? Step<T, false, true> : Step<T, false, false>)
                                : (o.bond_dashpot ? Step<T, true, true> : Step<T, true, false>);
-    for (int64_t m = 0; m < members; ++m) {
+    Pool::Get().Run(members, threads, [&](int64_t m) {
       const int64_t v = 2 * n * m, d = n * m, s = slots * m;
       const T* hist[5] = {h0.typed_data<T>() + s, h1.typed_data<T>() + s,
                           h2.typed_data<T>() + s, h3.typed_data<T>() + s,
@@ -393,7 +475,7 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
           step.typed_data()[m], band.typed_data() + d, pos_o->typed_data<T>() + v,
           vel_o->typed_data<T>() + v, omg_o->typed_data<T>() + d,
           disp_o->typed_data<T>() + v, hist_o, crit->typed_data<T>() + m);
-    }
+    });
     return ffi::Error::Success();
   };
   switch (pos.element_type()) {
@@ -454,4 +536,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<int64_t>("rule")
         .Attr<int64_t>("nan_bit")
         .Attr<int64_t>("overlap_bit")
-        .Attr<int64_t>("n_bands"));
+        .Attr<int64_t>("n_bands")
+        .Attr<int64_t>("threads"));
