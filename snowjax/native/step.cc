@@ -71,10 +71,15 @@ struct Options {
   int64_t nan_bit, overlap_bit, n_bands;
 };
 
+// The table's rows are cut into kBlocks fixed blocks of consecutive rows, each with its own
+// sums of the forces on the other ends: one member's blocks can run on several threads, and
+// the sums' order (so the rounding) is the same whatever the thread count.
+constexpr int64_t kBlocks = 2;
+
 // Scratch reused across calls (one set per thread and type): no allocation per step.
 template <typename T>
 std::vector<T>& scratch(int which, int64_t size) {
-  thread_local std::vector<T> buffers[21];
+  thread_local std::vector<T> buffers[21 + 3 * kBlocks];
   std::vector<T>& b = buffers[which];
   if (int64_t(b.size()) < size) b.resize(size);
   return b;
@@ -116,11 +121,12 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
   return pairs + adj;
 }
 
-// A persistent pool of worker threads for the batch's members: Run(count, threads, fn) calls
-// fn(m) for every m < count on the caller and threads - 1 workers, members taken in turn from
-// a shared counter. Each member's arithmetic is the same whichever thread runs it, so the
-// results do not depend on the thread count. One parallel call at a time; a forked child
-// (Dask, multiprocessing) gets a fresh pool, since the parent's threads do not exist there.
+// A persistent pool of worker threads: Run(count, threads, fn) calls fn(i) for every i < count
+// on the caller and threads - 1 workers, items taken in turn from a shared counter. A step of
+// one member forks and joins once per step, so an idle worker spins for a while (kSpin checks)
+// before it sleeps, and the caller spins while the last items finish. One parallel call at a
+// time; a forked child (Dask, multiprocessing) gets a fresh pool, since the parent's threads do
+// not exist there.
 class Pool {
  public:
   static Pool& Get() {
@@ -130,62 +136,78 @@ class Pool {
     return *instance_;
   }
 
-  void Run(int64_t count, int64_t threads, const std::function<void(int64_t)>& fn) {
+  template <typename F>
+  void Run(int64_t count, int64_t threads, F&& fn) {
     threads = std::min<int64_t>(threads, count);
     if (threads <= 1) {
-      for (int64_t m = 0; m < count; ++m) fn(m);
+      for (int64_t i = 0; i < count; ++i) fn(i);
       return;
     }
     std::lock_guard<std::mutex> one_call(call_);
-    {
-      std::lock_guard<std::mutex> g(m_);
-      while (int64_t(workers_.size()) < threads - 1) {
-        const int64_t id = int64_t(workers_.size());
-        workers_.emplace_back([this, id] { Work(id); });
-        workers_.back().detach();
-      }
-      fn_ = &fn;
-      count_ = count;
-      next_.store(0);
-      helpers_ = threads - 1;
-      pending_ = threads - 1;
-      ++generation_;
+    while (int64_t(workers_.size()) < threads - 1) {
+      const int64_t id = int64_t(workers_.size());
+      workers_.emplace_back([this, id] { Work(id); });
+      workers_.back().detach();
     }
-    wake_.notify_all();
+    const std::function<void(int64_t)> task = [&fn](int64_t i) { fn(i); };
+    fn_ = &task;
+    count_ = count;
+    next_.store(0, std::memory_order_relaxed);
+    helpers_.store(threads - 1, std::memory_order_relaxed);
+    pending_.store(threads - 1, std::memory_order_relaxed);
+    generation_.fetch_add(1, std::memory_order_release);
+    {
+      std::lock_guard<std::mutex> g(m_);  // a worker checks the generation under m_ to sleep
+      if (sleepers_ > 0) wake_.notify_all();
+    }
     Drain();
-    std::unique_lock<std::mutex> l(m_);
-    done_.wait(l, [this] { return pending_ == 0; });
+    while (pending_.load(std::memory_order_acquire) != 0) Relax();
     fn_ = nullptr;
   }
 
  private:
+  static constexpr int kSpin = 200000;
+
+  static void Relax() {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#endif
+  }
+
   void Drain() {
-    for (int64_t m = next_.fetch_add(1); m < count_; m = next_.fetch_add(1)) (*fn_)(m);
+    for (int64_t i = next_.fetch_add(1); i < count_; i = next_.fetch_add(1)) (*fn_)(i);
   }
 
   void Work(int64_t id) {
     uint64_t seen = 0;
     for (;;) {
-      {
-        std::unique_lock<std::mutex> l(m_);
-        wake_.wait(l, [&] { return generation_ != seen; });
-        seen = generation_;
-        if (id >= helpers_) continue;  // not needed in this call
+      uint64_t g = generation_.load(std::memory_order_acquire);
+      for (int spin = 0; g == seen && spin < kSpin; ++spin) {
+        Relax();
+        g = generation_.load(std::memory_order_acquire);
       }
+      if (g == seen) {
+        std::unique_lock<std::mutex> l(m_);
+        ++sleepers_;
+        wake_.wait(l, [&] { return generation_.load(std::memory_order_acquire) != seen; });
+        --sleepers_;
+        g = generation_.load(std::memory_order_acquire);
+      }
+      seen = g;
+      if (id >= helpers_.load(std::memory_order_relaxed)) continue;  // not needed this call
       Drain();
-      std::lock_guard<std::mutex> g(m_);
-      if (--pending_ == 0) done_.notify_one();
+      pending_.fetch_sub(1, std::memory_order_release);
     }
   }
 
   static inline Pool* instance_ = nullptr;
   std::mutex call_, m_;
-  std::condition_variable wake_, done_;
+  std::condition_variable wake_;
   std::vector<std::thread> workers_;
   const std::function<void(int64_t)>* fn_ = nullptr;
-  int64_t count_ = 0, helpers_ = 0, pending_ = 0;
-  uint64_t generation_ = 0;
-  std::atomic<int64_t> next_{0};
+  int64_t count_ = 0, sleepers_ = 0;
+  std::atomic<int64_t> next_{0}, helpers_{0}, pending_{0};
+  std::atomic<uint64_t> generation_{0};
 };
 
 template <typename T, bool SMOOTH, bool BOND_DASHPOT>
@@ -194,7 +216,7 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
              const int32_t* mobile, const int32_t* nbr, const T* nb_rad, const T* nb_mass,
              const bool* nb_mob, const T* const* hist, const T* par,
              int32_t step, const int32_t* band, T* pos_o, T* vel_o, T* omg_o, T* disp_o,
-             T* const* hist_o, T* criterion) {
+             T* const* hist_o, T* criterion, int64_t block_threads) {
   const T dt = T(o.dt), L = T(o.length), half = T(0.5), two = T(2), zero = T(0);
   const T floor_ = T(1e-6), eps = T(1e-9), eps2 = T(1e-9 * 1e-9);
   const T E = par[kE], Eb = par[kEb], kappa = par[kKappa], mu_p = par[kMuP], mu_g = par[kMuG];
@@ -210,173 +232,198 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   const bool clamp_fn = o.dp_mode == 1 || o.dp_mode == 3;
   const bool no_slip_damp = o.dp_mode == 2 || o.dp_mode == 3;
   const bool after_breakage = o.after_breakage != 0;
+  // shared by the blocks: the owners' sums, the per-disk columns (structure of arrays), and
+  // each block's sums of the other ends' shares
   T* fx_sum = scratch<T>(0, n).data();
   T* fy_sum = scratch<T>(1, n).data();
   T* t_sum = scratch<T>(2, n).data();
-  T* FX = scratch<T>(3, R).data();
-  T* FY = scratch<T>(4, R).data();
-  T* TA = scratch<T>(5, R).data();
-  // per-disk columns (structure of arrays), and column k's other ends gathered contiguously
   T* X = scratch<T>(6, n).data();
   T* Y = scratch<T>(7, n).data();
   T* VX = scratch<T>(8, n).data();
   T* VY = scratch<T>(9, n).data();
   T* MOB = scratch<T>(10, n).data();
+  T* acc[kBlocks][3];
+  for (int64_t b = 0; b < kBlocks; ++b)
+    for (int c = 0; c < 3; ++c) acc[b][c] = scratch<T>(int(21 + 3 * b + c), n).data();
   for (int64_t d = 0; d < n; ++d) {
     X[d] = pos[2 * d]; Y[d] = pos[2 * d + 1]; VX[d] = vel[2 * d]; VY[d] = vel[2 * d + 1];
     MOB[d] = mobile[d] != 0 ? T(1) : zero;
     fx_sum[d] = zero; fy_sum[d] = zero; t_sum[d] = zero;
   }
-  T* OX = scratch<T>(11, R).data();
-  T* OY = scratch<T>(12, R).data();
-  T* OVX = scratch<T>(13, R).data();
-  T* OVY = scratch<T>(14, R).data();
-  T* OW = scratch<T>(15, R).data();
-  T* OMOB = scratch<T>(16, R).data();
-  T max_ratio = zero;
+  T ratios[kBlocks];
   const int32_t R32 = int32_t(R), n32 = int32_t(n);
-  for (int64_t k = 0; k < K; ++k) {
-    const int32_t* nb = nbr + k * R;
-    const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
-    const T* OMASS = nb_mass + k * R;
-    const bool* omob = nb_mob + k * R;
-    const T* h_shear = hist[0] + k * R;
-    const T* h_bond = hist[1] + k * R;
-    const T* h_bn = hist[2] + k * R;
-    const T* h_bs = hist[3] + k * R;
-    const T* h_bm = hist[4] + k * R;
-    T* o_shear = hist_o[0] + k * R;
-    T* o_bond = hist_o[1] + k * R;
-    T* o_bn = hist_o[2] + k * R;
-    T* o_bs = hist_o[3] + k * R;
-    T* o_bm = hist_o[4] + k * R;
-    for (int32_t i = 0; i < R32; ++i) {  // pass 0: gather the other ends (padding: n)
-      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-      OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
-      OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
-    }
-    // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
-#pragma omp simd reduction(max : max_ratio)
-    for (int32_t i = 0; i < R32; ++i) {
-      // indices as T (exact below 2^24 disks), so that every mask has the width of T
-      const T fj = T(nb[i]);
-      const bool valid = (fj < T(n32)) & (fj >= zero);
-      const bool first = T(i) < fj;  // canonical order: the lower index is end a
-      // both ends' values loaded first, then ordered (a select of loaded values vectorises,
-      // a select of addresses would be a gather)
-      const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
-      const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
-      const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
-      const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
-      const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
-      const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
-      T bx = xa - xb;
-      bx = bx - L * std::rint(bx * inv_L);
-      const T by = ya - yb;
-      // --- kinematics
-      const T sq = bx * bx + by * by;
-      const T root = std::sqrt(sq);
-      const T dist = sq > eps2 ? root : eps;
-      const T inv_dist = T(1) / dist;
-      const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
-      const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
-      const T overlap = (ra + rb) - dist;
-      const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
-      const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
-      const T spin = arm_i * wa + arm_j * wb;
-      const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
-      const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
-      const T vrx = (vxa - vxb) - spin * tx;
-      const T vry = (vya - vyb) - spin * ty;
-      const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
-      // --- linear contact
-      const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
-      const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
-      const bool ground = mob_a * mob_b == zero;
-      const bool touching = (overlap > zero) & valid;
-      const T rmin = ra < rb ? ra : rb;
-      const T inv_sum = T(1) / (ra + rb);
-      const T k_n = E * two * rmin * inv_sum;
-      const T k_s = k_n * inv_kappa;
-      const T m_red = ma * mb / (ma + mb);
-      const T m_c = (ball & ground) ? (mob_a != zero ? ma : mb) : m_red;
-      const T area = two * rmin;
-      const T inertia_b = two_thirds * (rmin * rmin * rmin);
-      const T kbn = Eb * inv_sum;
-      const T kbs = kbn * inv_kappa;
-      const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
-      const T bond_old = h_bond[i];
-      const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
-      const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
-      const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
-      const T root_n = std::sqrt(m_c * k_n_damp);
-      const T fn_damp = -(two * beta_n * root_n) * v_n;
-      T fn = touching ? fn_spring + fn_damp : zero;
-      fn = clamp_fn & (fn < zero) ? zero : fn;
-      const T mu = ground ? mu_g : mu_p;
-      const T trial = h_shear[i] - k_s * v_t * dt;
-      const T limit = mu * fn_spring;
-      const bool slip = std::abs(trial) > limit;
-      const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
-      const T fs_spring = touching ? capped : zero;
-      const bool sliding = slip & touching;
-      // sqrt(m_c k_s) = sqrt(m_c k_n / kappa) without a second root unless bonds add stiffness
-      const T root_s = bond_dashpot ? std::sqrt(m_c * k_s_damp) : root_n * root_inv_kappa;
-      T fs_damp = -(two * beta_s * root_s) * v_t;
-      fs_damp = no_slip_damp & sliding ? zero : fs_damp;
-      const T fs = touching ? fs_spring + fs_damp : zero;
-      // --- parallel bond
-      const T fb_n = h_bn[i] - gk_n * v_n * dt;
-      const T fb_s = h_bs[i] - gk_s * v_t * dt;
-      const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
-      const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
-      // R_b / I_b = 1.5 / R_b^2
-      const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
-      const T tau = std::abs(fb_s) * inv_area;
-      const T cf = std::sqrt(fn * fn + fs * fs);
-      T surv, form;
-      if constexpr (SMOOTH) {
-        surv = sigmoid((T(1) - sigma * inv_sigma_b) * inv_w) *
-               sigmoid((T(1) - tau * inv_tau_b) * inv_w);
-        form = sigmoid((cf * inv_Fa - T(1)) * inv_w);
-      } else {
-        surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
-        form = cf > Fa ? T(1) : zero;
+  auto block = [&](int64_t blk) {
+    // rows [i0, i1) of every column; the other ends' shares into this block's own sums
+    const int32_t i0 = int32_t(blk * R / kBlocks), i1 = int32_t((blk + 1) * R / kBlocks);
+    T* ax_ = acc[blk][0];
+    T* ay_ = acc[blk][1];
+    T* at_ = acc[blk][2];
+    std::fill(ax_, ax_ + n, zero);
+    std::fill(ay_, ay_ + n, zero);
+    std::fill(at_, at_ + n, zero);
+    // this thread's gathers of the other ends (indexed by row, like the table)
+    T* FX = scratch<T>(3, R).data();
+    T* FY = scratch<T>(4, R).data();
+    T* TA = scratch<T>(5, R).data();
+    T* OX = scratch<T>(11, R).data();
+    T* OY = scratch<T>(12, R).data();
+    T* OVX = scratch<T>(13, R).data();
+    T* OVY = scratch<T>(14, R).data();
+    T* OW = scratch<T>(15, R).data();
+    T* OMOB = scratch<T>(16, R).data();
+    T max_ratio = zero;
+    for (int64_t k = 0; k < K; ++k) {
+      const int32_t* nb = nbr + k * R;
+      const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
+      const T* OMASS = nb_mass + k * R;
+      const bool* omob = nb_mob + k * R;
+      const T* h_shear = hist[0] + k * R;
+      const T* h_bond = hist[1] + k * R;
+      const T* h_bn = hist[2] + k * R;
+      const T* h_bs = hist[3] + k * R;
+      const T* h_bm = hist[4] + k * R;
+      T* o_shear = hist_o[0] + k * R;
+      T* o_bond = hist_o[1] + k * R;
+      T* o_bn = hist_o[2] + k * R;
+      T* o_bs = hist_o[3] + k * R;
+      T* o_bm = hist_o[4] + k * R;
+      for (int32_t i = i0; i < i1; ++i) {  // pass 0: gather the other ends (padding: n)
+        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+        OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
+        OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
       }
-      T kept = bond_old < surv ? bond_old : surv;
-      kept = valid ? kept : zero;
-      T formed = touching & !ground ? form : zero;
-      kept = kept > floor_ ? kept : zero;
-      formed = after_breakage ? formed * (T(1) - (bond_old - kept)) : formed;
-      formed = form_now ? formed : zero;
-      formed = formed > floor_ ? formed : zero;
-      const T bond = kept > formed ? kept : formed;
-      // --- outputs (padding: zero)
-      const T scale = kept > zero ? T(1) : zero;
-      o_shear[i] = fs_spring;
-      o_bond[i] = bond;
-      o_bn[i] = scale * fb_n;
-      o_bs[i] = scale * fb_s;
-      o_bm[i] = scale * m_b;
-      const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
-      const T ratio = valid ? overlap * inv_rmin : zero;
-      max_ratio = ratio > max_ratio ? ratio : max_ratio;
-      // the owner's share (row i, contiguous) here; the other end's in pass 2
-      const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
-      const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
-      const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
-      const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
-      fx_sum[i] += first ? fx_p : -fx_p;
-      fy_sum[i] += first ? fy_p : -fy_p;
-      t_sum[i] += first ? tq_a : tq_b;
-      FX[i] = first ? -fx_p : fx_p;
-      FY[i] = first ? -fy_p : fy_p;
-      TA[i] = first ? tq_b : tq_a;
+      // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
+  #pragma omp simd reduction(max : max_ratio)
+      for (int32_t i = i0; i < i1; ++i) {
+        // indices as T (exact below 2^24 disks), so that every mask has the width of T
+        const T fj = T(nb[i]);
+        const bool valid = (fj < T(n32)) & (fj >= zero);
+        const bool first = T(i) < fj;  // canonical order: the lower index is end a
+        // both ends' values loaded first, then ordered (a select of loaded values vectorises,
+        // a select of addresses would be a gather)
+        const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
+        const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
+        const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
+        const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
+        const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
+        const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
+        T bx = xa - xb;
+        bx = bx - L * std::rint(bx * inv_L);
+        const T by = ya - yb;
+        // --- kinematics
+        const T sq = bx * bx + by * by;
+        const T root = std::sqrt(sq);
+        const T dist = sq > eps2 ? root : eps;
+        const T inv_dist = T(1) / dist;
+        const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
+        const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
+        const T overlap = (ra + rb) - dist;
+        const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
+        const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
+        const T spin = arm_i * wa + arm_j * wb;
+        const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
+        const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
+        const T vrx = (vxa - vxb) - spin * tx;
+        const T vry = (vya - vyb) - spin * ty;
+        const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
+        // --- linear contact
+        const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
+        const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
+        const bool ground = mob_a * mob_b == zero;
+        const bool touching = (overlap > zero) & valid;
+        const T rmin = ra < rb ? ra : rb;
+        const T inv_sum = T(1) / (ra + rb);
+        const T k_n = E * two * rmin * inv_sum;
+        const T k_s = k_n * inv_kappa;
+        const T m_red = ma * mb / (ma + mb);
+        const T m_c = (ball & ground) ? (mob_a != zero ? ma : mb) : m_red;
+        const T area = two * rmin;
+        const T inertia_b = two_thirds * (rmin * rmin * rmin);
+        const T kbn = Eb * inv_sum;
+        const T kbs = kbn * inv_kappa;
+        const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
+        const T bond_old = h_bond[i];
+        const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
+        const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
+        const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
+        const T root_n = std::sqrt(m_c * k_n_damp);
+        const T fn_damp = -(two * beta_n * root_n) * v_n;
+        T fn = touching ? fn_spring + fn_damp : zero;
+        fn = clamp_fn & (fn < zero) ? zero : fn;
+        const T mu = ground ? mu_g : mu_p;
+        const T trial = h_shear[i] - k_s * v_t * dt;
+        const T limit = mu * fn_spring;
+        const bool slip = std::abs(trial) > limit;
+        const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
+        const T fs_spring = touching ? capped : zero;
+        const bool sliding = slip & touching;
+        // sqrt(m_c k_s) = sqrt(m_c k_n / kappa) without a second root unless bonds add stiffness
+        const T root_s = bond_dashpot ? std::sqrt(m_c * k_s_damp) : root_n * root_inv_kappa;
+        T fs_damp = -(two * beta_s * root_s) * v_t;
+        fs_damp = no_slip_damp & sliding ? zero : fs_damp;
+        const T fs = touching ? fs_spring + fs_damp : zero;
+        // --- parallel bond
+        const T fb_n = h_bn[i] - gk_n * v_n * dt;
+        const T fb_s = h_bs[i] - gk_s * v_t * dt;
+        const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
+        const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
+        // R_b / I_b = 1.5 / R_b^2
+        const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
+        const T tau = std::abs(fb_s) * inv_area;
+        const T cf = std::sqrt(fn * fn + fs * fs);
+        T surv, form;
+        if constexpr (SMOOTH) {
+          surv = sigmoid((T(1) - sigma * inv_sigma_b) * inv_w) *
+                 sigmoid((T(1) - tau * inv_tau_b) * inv_w);
+          form = sigmoid((cf * inv_Fa - T(1)) * inv_w);
+        } else {
+          surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
+          form = cf > Fa ? T(1) : zero;
+        }
+        T kept = bond_old < surv ? bond_old : surv;
+        kept = valid ? kept : zero;
+        T formed = touching & !ground ? form : zero;
+        kept = kept > floor_ ? kept : zero;
+        formed = after_breakage ? formed * (T(1) - (bond_old - kept)) : formed;
+        formed = form_now ? formed : zero;
+        formed = formed > floor_ ? formed : zero;
+        const T bond = kept > formed ? kept : formed;
+        // --- outputs (padding: zero)
+        const T scale = kept > zero ? T(1) : zero;
+        o_shear[i] = fs_spring;
+        o_bond[i] = bond;
+        o_bn[i] = scale * fb_n;
+        o_bs[i] = scale * fb_s;
+        o_bm[i] = scale * m_b;
+        const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
+        const T ratio = valid ? overlap * inv_rmin : zero;
+        max_ratio = ratio > max_ratio ? ratio : max_ratio;
+        // the owner's share (row i, contiguous) here; the other end's in pass 2
+        const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
+        const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
+        const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
+        const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
+        fx_sum[i] += first ? fx_p : -fx_p;
+        fy_sum[i] += first ? fy_p : -fy_p;
+        t_sum[i] += first ? tq_a : tq_b;
+        FX[i] = first ? -fx_p : fx_p;
+        FY[i] = first ? -fy_p : fy_p;
+        TA[i] = first ? tq_b : tq_a;
+      }
+      // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
+      for (int32_t i = i0; i < i1; ++i) {
+        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+        ax_[j] += FX[i]; ay_[j] += FY[i]; at_[j] += TA[i];
+      }
     }
-    // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
-    for (int32_t i = 0; i < R32; ++i) {
-      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-      fx_sum[j] += FX[i]; fy_sum[j] += FY[i]; t_sum[j] += TA[i];
+    ratios[blk] = max_ratio;
+  };
+  Pool::Get().Run(kBlocks, block_threads, block);
+  T max_ratio = zero;
+  for (int64_t b = 0; b < kBlocks; ++b) max_ratio = ratios[b] > max_ratio ? ratios[b] : max_ratio;
+  for (int64_t d = 0; d < n; ++d) {  // the blocks' sums, in block order
+    for (int64_t b = 0; b < kBlocks; ++b) {
+      fx_sum[d] += acc[b][0][d]; fy_sum[d] += acc[b][1][d]; t_sum[d] += acc[b][2][d];
     }
   }
   T bad = zero, below = zero;
@@ -458,7 +505,10 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
     // the rule and the bonded dashpot as template arguments: no select computes both sides
     auto step_fn = o.rule == 0 ? (o.bond_dashpot ? Step<T, false, true> : Step<T, false, false>)
                                : (o.bond_dashpot ? Step<T, true, true> : Step<T, true, false>);
-    Pool::Get().Run(members, threads, [&](int64_t m) {
+    // threads over members when there are enough of them, else over each member's blocks
+    const bool by_member = members >= threads;
+    const int64_t member_threads = by_member ? threads : 1, block_threads = by_member ? 1 : threads;
+    Pool::Get().Run(members, member_threads, [&](int64_t m) {
       const int64_t v = 2 * n * m, d = n * m, s = slots * m;
       const T* hist[5] = {h0.typed_data<T>() + s, h1.typed_data<T>() + s,
                           h2.typed_data<T>() + s, h3.typed_data<T>() + s,
@@ -474,7 +524,7 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
           nb_mob.typed_data() + s, hist, par.typed_data<T>() + kNP * m,
           step.typed_data()[m], band.typed_data() + d, pos_o->typed_data<T>() + v,
           vel_o->typed_data<T>() + v, omg_o->typed_data<T>() + d,
-          disp_o->typed_data<T>() + v, hist_o, crit->typed_data<T>() + m);
+          disp_o->typed_data<T>() + v, hist_o, crit->typed_data<T>() + m, block_threads);
     });
     return ffi::Error::Success();
   };
