@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
@@ -123,8 +124,9 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
 
 // A persistent pool of worker threads: Run(count, threads, fn) calls fn(i) for every i < count
 // on the caller and threads - 1 workers, items taken in turn from a shared counter. A step of
-// one member forks and joins once per step, so an idle worker spins for a while (kSpin checks)
-// before it sleeps, and the caller spins while the last items finish. One parallel call at a
+// one member forks and joins once per step, so an idle worker spins for kSpinUs microseconds
+// (longer than the work between two steps) before it sleeps, and the caller spins while the
+// last items finish. One parallel call at a
 // time; a forked child (Dask, multiprocessing) gets a fresh pool, since the parent's threads do
 // not exist there.
 class Pool {
@@ -166,7 +168,7 @@ class Pool {
   }
 
  private:
-  static constexpr int kSpin = 200000;
+  static constexpr int64_t kSpinUs = 200;
 
   static void Relax() {
 #if defined(__x86_64__) || defined(__i386__)
@@ -182,9 +184,11 @@ class Pool {
     uint64_t seen = 0;
     for (;;) {
       uint64_t g = generation_.load(std::memory_order_acquire);
-      for (int spin = 0; g == seen && spin < kSpin; ++spin) {
+      const auto until = std::chrono::steady_clock::now() + std::chrono::microseconds(kSpinUs);
+      for (int spin = 1; g == seen; ++spin) {
         Relax();
         g = generation_.load(std::memory_order_acquire);
+        if (spin % 64 == 0 && std::chrono::steady_clock::now() > until) break;
       }
       if (g == seen) {
         std::unique_lock<std::mutex> l(m_);
