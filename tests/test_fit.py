@@ -683,7 +683,10 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
                            str(truth), "--no-progress"])
     assert res.exit_code == 0, res.output
     run = read_dataset(truth)
-    empty = ~np.isfinite(run["velocity"].values)
+    # a bin a fit cannot use: no finite velocity, or no positive spread (a bin one disk
+    # crossed once has a velocity and a zero spread)
+    std = run["velocity_std"].values
+    empty = ~(np.isfinite(run["velocity"].values) & np.isfinite(std) & (std > 0))
     assert empty.any()  # the ground bin at least: the file has bins a fit cannot use
     messages = []
     prof = from_simulation(run, path=truth, log=messages.append)

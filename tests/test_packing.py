@@ -1,6 +1,5 @@
 """The initial column: polydisperse disks grown and relaxed over a fixed ground row."""
 
-import time
 
 import numpy as np
 import pytest
@@ -196,9 +195,8 @@ def test_bad_input_raises_naming_the_parameter(kwargs, name):
 
 @pytest.mark.slow
 def test_full_size_column():
-    t0 = time.process_time()
+    # its cost is a benchmark's figure (sweep_speed.py's pack_s), not a test's
     col = pack_column(seed=0, dtype=np.float64)  # 3.2 m x 2.5 m at phi = 0.85
-    cpu = time.process_time() - t0  # CPU time, all threads: wall time depends on other load
     n = col.radii.shape[0]
     assert 1300 <= n <= 1370
     assert abs(col.achieved_volume_fraction - PHI) < 0.01
@@ -206,4 +204,3 @@ def test_full_size_column():
     worst = _all_overlaps(col, 3.2).max()
     assert col.max_overlap == pytest.approx(worst / R_MIN, rel=1e-9)
     assert col.ground_positions.shape == (40, 2)
-    assert cpu < 60.0  # ~23 s measured on 2 cores

@@ -82,9 +82,16 @@ def test_table_has_one_row_per_job_and_the_columns(quick):
 
 @slow
 def test_scenario_1_is_sheared(quick):
+    # quick mode stops before steady state, while the shear still sits low in the column, and
+    # there the shape's Bagnold / two-layer split follows the rounding. This fixture's XLA step,
+    # unchanged, gave Bagnold on earlier CPUs and two-layer on 2026-12-22's Zen 1 (AVX2) CPU
+    # (slip 0.69, surface 6.22 m/s, y90 1.30 of 2.68 m); on that CPU the native step gave
+    # Bagnold before its rows were summed in blocks and two-layer after. So the test asks for
+    # a sheared profile, never a plug, a stop or an inversion; the steady shape is the full
+    # reproduction's (docs/REPRODUCE.md: Bagnold on every seed).
     _, m = metrics(quick[0], "scenario_1")
     assert m.surface_velocity - m.slip_velocity > 0.5 * m.surface_velocity
-    assert m.shape in ("Bagnold", "sheared")
+    assert m.shape in ("Bagnold", "sheared", "two-layer")
 
 
 @slow
