@@ -116,11 +116,12 @@ def available() -> bool:
 
 
 def threads() -> int:
-    """Threads the step kernel runs a batch's members on (one member per thread at a time).
+    """Threads of the step kernel: a batch's members spread over them, or, with fewer members
+    than threads, each member's two row blocks.
 
     ``$SNOWJAX_KERNEL_THREADS`` when set, else the cores this process may use divided by the
     host CPU devices (so ``--cpu-devices 2`` on 2 cores gives each device's kernel one
-    thread). A member's arithmetic does not depend on it.
+    thread). Results do not depend on it, bit for bit.
 
     Example::
 
