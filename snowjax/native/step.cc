@@ -36,14 +36,32 @@ enum P {
 template <typename T> struct ExpConst;
 template <> struct ExpConst<float> {
   using I = int32_t;
-  static constexpr int kDegree = 7, kMant = 23, kBias = 127;
+  static constexpr int kMant = 23, kBias = 127;
   static constexpr float kLo = -87.0f, kHi = 88.0f;
 };
 template <> struct ExpConst<double> {
   using I = int64_t;
-  static constexpr int kDegree = 13, kMant = 52, kBias = 1023;
+  static constexpr int kMant = 52, kBias = 1023;
   static constexpr double kLo = -708.0, kHi = 709.0;
 };
+
+// sum_{d <= degree} r^d / d!: float by Estrin's scheme (4 dependent steps instead of Horner's
+// 7, the smooth rule's loop is latency-bound), double by Horner; no division either way
+inline float taylor_exp(float r) {
+  const float r2 = r * r, r4 = r2 * r2;
+  const float p23 = float(1.0 / 2) + float(1.0 / 6) * r;
+  const float p45 = float(1.0 / 24) + float(1.0 / 120) * r;
+  const float p67 = float(1.0 / 720) + float(1.0 / 5040) * r;
+  return 1.0f + ((r + r2 * p23) + r4 * (p45 + r2 * p67));  // the 1 last: the smallest rounding
+}
+inline double taylor_exp(double r) {
+  double c[14];
+  c[0] = 1.0;
+  for (int d = 1; d <= 13; ++d) c[d] = c[d - 1] / d;  // constants: folded at compile time
+  double p = c[13];
+  for (int d = 12; d >= 0; --d) p = p * r + c[d];
+  return p;
+}
 
 template <typename T>
 inline T exp_(T x) {
@@ -52,8 +70,7 @@ inline T exp_(T x) {
   x = x < T(C::kLo) ? T(C::kLo) : (x > T(C::kHi) ? T(C::kHi) : x);
   const T k = std::rint(x * T(1.4426950408889634));
   const T r = (x - k * T(0.693145751953125)) - k * T(1.428606820309417232e-6);
-  T p = T(1);
-  for (int d = C::kDegree; d >= 1; --d) p = T(1) + p * r / T(d);  // Horner, 1 + r (1 + r/2 ...)
+  const T p = taylor_exp(r);
   const I bits = (I(k) + I(C::kBias)) << C::kMant;
   T scale;
   std::memcpy(&scale, &bits, sizeof(T));
