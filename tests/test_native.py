@@ -59,6 +59,29 @@ def test_native_and_xla_steps_agree_over_1500_steps_in_fp64(rule):
     assert float(jnp.sum(a.history.bond > 0)) >= 10  # bonds are exercised
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_kernels_exp_is_within_two_ulp_over_its_range(dtype):
+    # The smooth rule's logistics use the kernel's own exp (a polynomial, no libm call, so
+    # that the pair loop vectorises). The fp64 step test above cannot see the float one, and
+    # a float step differs from XLA's by the conditioning of the forces (1e-4 on a bond state,
+    # measured), far above an exp error. So the exp is checked alone, against numpy's exp in
+    # double (float) or in long double (double): within 2 ulp of the result, over the range
+    # the kernel clamps to. One coefficient 1 % off (1/119 for 1/120 in float) shows at 7 ulp.
+    hi = 88.0 if dtype == np.float32 else 709.0
+    x = np.linspace(-hi + 1.0, hi - 1.0, 400_001).astype(dtype)
+    got = native.kernel_exp(x)
+    assert got.dtype == dtype
+    if dtype == np.float32:
+        want = np.exp(x.astype(np.float64))
+    else:
+        want = np.exp(x.astype(np.longdouble))
+    err = np.abs(got.astype(want.dtype) - want) / np.spacing(want.astype(dtype))
+    assert float(err.max()) <= 2.0, float(err.max())
+    np.testing.assert_array_equal(native.kernel_exp(np.zeros(3, dtype)), np.ones(3, dtype))
+    with pytest.raises(ValueError, match="float32 or float64"):
+        native.kernel_exp(np.arange(3))
+
+
 @pytest.mark.parametrize("changes", [
     dict(dp_mode=0), dict(dp_mode=1), dict(dp_mode=3), dict(ground_damping_mass="ball"),
     dict(bonded_dashpot="linear+bond"), dict(bond_formation="after-breakage"),

@@ -27,8 +27,10 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["PARAM_FIELDS", "REBUILD_TARGET", "TARGET", "THREADS_ENV", "available",
-           "build_error", "library_path", "threads"]
+           "build_error", "kernel_exp", "library_path", "threads"]
 
 TARGET = "snowjax_step"
 """The FFI target name of the step kernel."""
@@ -113,6 +115,29 @@ def available() -> bool:
         except Exception as exc:  # noqa: BLE001 - any failure means: use the XLA step
             _state.update(ok=False, error=f"{type(exc).__name__}: {exc}")
     return _state["ok"]
+
+
+def kernel_exp(x) -> np.ndarray:
+    """The step kernel's own exp (used by the smooth rule's logistics), elementwise.
+
+    Args:
+      x: float32 or float64 values; the result has their dtype.
+
+    Example::
+
+        native.kernel_exp(np.float32([0.0, 1.0]))  # array([1., 2.7182817], dtype=float32)
+    """
+    x = np.ascontiguousarray(x)
+    if x.dtype not in (np.float32, np.float64):
+        raise ValueError(f"kernel_exp: float32 or float64 values only, got {x.dtype}")
+    if not available():
+        raise RuntimeError(f"the native kernel is not available: {build_error()}")
+    out = np.empty_like(x)
+    handle = _state["handle"]
+    fn = handle.SnowjaxExpF32 if x.dtype == np.float32 else handle.SnowjaxExpF64
+    fn(x.ctypes.data_as(ctypes.c_void_p), out.ctypes.data_as(ctypes.c_void_p),
+       ctypes.c_int64(x.size))
+    return out
 
 
 def threads() -> int:

@@ -561,6 +561,14 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
 
 }  // namespace
 
+// The kernel's exp on n values, for tests of its accuracy (snowjax.native.kernel_exp)
+extern "C" void SnowjaxExpF32(const float* x, float* out, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) out[i] = exp_(x[i]);
+}
+extern "C" void SnowjaxExpF64(const double* x, double* out, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) out[i] = exp_(x[i]);
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(
     SnowjaxStep, StepImpl,
     ffi::Ffi::Bind()
