@@ -31,10 +31,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from snowjax.cli import fit_settings  # noqa: E402
-from snowjax.recording import coarse_grain_frames  # noqa: E402
 from snowjax.engine import BatchEngine  # noqa: E402
 from snowjax.io import read_result, warm_start_from_dataset  # noqa: E402
 from snowjax.native import threads  # noqa: E402
+from snowjax.recording import coarse_grain_frames  # noqa: E402
 from snowjax.setup import build_column  # noqa: E402
 
 base, spec = fit_settings(False)
