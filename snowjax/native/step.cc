@@ -231,13 +231,27 @@ class Pool {
   std::atomic<uint64_t> generation_{0};
 };
 
+// What one block of the table's rows reads and writes.
+template <typename T>
+struct Rows {
+  const T *X, *Y, *VX, *VY, *MOB, *omg, *rad, *mass;  // per disk
+  const int32_t* nbr;  // the table [K, R], its copies of the other ends' constants, its history
+  const T *nb_rad, *nb_mass;
+  const bool* nb_mob;
+  const T* const* hist;
+  T* const* hist_o;
+  T *fx_sum, *fy_sum, *t_sum;  // the owners' sums (each block writes its own rows)
+  T *ax, *ay, *at;  // this block's own sums of the other ends' shares
+};
+
+// The pair law over rows [i0, i1) of every column of the table: the owners' shares into the
+// shared sums, the other ends' into the block's own. Returns the largest overlap ratio. Its
+// inputs are values copied into locals, not a lambda's captures: GCC reloads a captured
+// reference in every iteration (the loop's stores might alias it), and the law's loop then
+// does not vectorise.
 template <typename T, bool SMOOTH, bool BOND_DASHPOT>
-int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, const T* vel,
-             const T* omg, const T* disp, const T* rad, const T* mass, const T* inert,
-             const int32_t* mobile, const int32_t* nbr, const T* nb_rad, const T* nb_mass,
-             const bool* nb_mob, const T* const* hist, const T* par,
-             int32_t step, const int32_t* band, T* pos_o, T* vel_o, T* omg_o, T* disp_o,
-             T* const* hist_o, T* criterion, int64_t block_threads) {
+T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, int64_t R,
+           int32_t i0, int32_t i1, const Rows<T> rows) {
   const T dt = T(o.dt), L = T(o.length), half = T(0.5), two = T(2), zero = T(0);
   const T floor_ = T(1e-6), eps = T(1e-9), eps2 = T(1e-9 * 1e-9);
   const T E = par[kE], Eb = par[kEb], kappa = par[kKappa], mu_p = par[kMuP], mu_g = par[kMuG];
@@ -253,6 +267,187 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   const bool clamp_fn = o.dp_mode == 1 || o.dp_mode == 3;
   const bool no_slip_damp = o.dp_mode == 2 || o.dp_mode == 3;
   const bool after_breakage = o.after_breakage != 0;
+  const T *const X = rows.X, *const Y = rows.Y, *const VX = rows.VX, *const VY = rows.VY;
+  const T *const MOB = rows.MOB, *const omg = rows.omg, *const rad = rows.rad;
+  const T* const mass = rows.mass;
+  const int32_t* const nbr = rows.nbr;
+  const T *const nb_rad = rows.nb_rad, *const nb_mass = rows.nb_mass;
+  const bool* const nb_mob = rows.nb_mob;
+  T *const fx_sum = rows.fx_sum, *const fy_sum = rows.fy_sum, *const t_sum = rows.t_sum;
+  T *const ax = rows.ax, *const ay = rows.ay, *const at = rows.at;
+  const T* hist[5];
+  T* hist_o[5];
+  for (int c = 0; c < 5; ++c) hist[c] = rows.hist[c], hist_o[c] = rows.hist_o[c];
+  const int32_t n32 = int32_t(n);
+  std::fill(ax, ax + n, zero);
+  std::fill(ay, ay + n, zero);
+  std::fill(at, at + n, zero);
+  // this thread's gathers of the other ends (indexed by row, like the table)
+  T* FX = scratch<T>(3, R).data();
+  T* FY = scratch<T>(4, R).data();
+  T* TA = scratch<T>(5, R).data();
+  T* OX = scratch<T>(11, R).data();
+  T* OY = scratch<T>(12, R).data();
+  T* OVX = scratch<T>(13, R).data();
+  T* OVY = scratch<T>(14, R).data();
+  T* OW = scratch<T>(15, R).data();
+  T* OMOB = scratch<T>(16, R).data();
+  T max_ratio = zero;
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* nb = nbr + k * R;
+    const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
+    const T* OMASS = nb_mass + k * R;
+    const bool* omob = nb_mob + k * R;
+    const T* h_shear = hist[0] + k * R;
+    const T* h_bond = hist[1] + k * R;
+    const T* h_bn = hist[2] + k * R;
+    const T* h_bs = hist[3] + k * R;
+    const T* h_bm = hist[4] + k * R;
+    T* o_shear = hist_o[0] + k * R;
+    T* o_bond = hist_o[1] + k * R;
+    T* o_bn = hist_o[2] + k * R;
+    T* o_bs = hist_o[3] + k * R;
+    T* o_bm = hist_o[4] + k * R;
+    for (int32_t i = i0; i < i1; ++i) {  // pass 0: gather the other ends (padding: n)
+      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+      OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
+      OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
+    }
+    // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
+  #pragma omp simd reduction(max : max_ratio)
+    for (int32_t i = i0; i < i1; ++i) {
+      // indices as T (exact below 2^24 disks), so that every mask has the width of T
+      const T fj = T(nb[i]);
+      const bool valid = (fj < T(n32)) & (fj >= zero);
+      const bool first = T(i) < fj;  // canonical order: the lower index is end a
+      // both ends' values loaded first, then ordered (a select of loaded values vectorises,
+      // a select of addresses would be a gather)
+      const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
+      const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
+      const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
+      const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
+      const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
+      const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
+      T bx = xa - xb;
+      bx = bx - L * std::rint(bx * inv_L);
+      const T by = ya - yb;
+      // --- kinematics
+      const T sq = bx * bx + by * by;
+      const T root = std::sqrt(sq);
+      const T dist = sq > eps2 ? root : eps;
+      const T inv_dist = T(1) / dist;
+      const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
+      const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
+      const T overlap = (ra + rb) - dist;
+      const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
+      const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
+      const T spin = arm_i * wa + arm_j * wb;
+      const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
+      const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
+      const T vrx = (vxa - vxb) - spin * tx;
+      const T vry = (vya - vyb) - spin * ty;
+      const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
+      // --- linear contact
+      const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
+      const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
+      const bool ground = mob_a * mob_b == zero;
+      const bool touching = (overlap > zero) & valid;
+      const T rmin = ra < rb ? ra : rb;
+      const T inv_sum = T(1) / (ra + rb);
+      const T k_n = E * two * rmin * inv_sum;
+      const T k_s = k_n * inv_kappa;
+      const T m_red = ma * mb / (ma + mb);
+      const T m_c = (ball & ground) ? (mob_a != zero ? ma : mb) : m_red;
+      const T area = two * rmin;
+      const T inertia_b = two_thirds * (rmin * rmin * rmin);
+      const T kbn = Eb * inv_sum;
+      const T kbs = kbn * inv_kappa;
+      const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
+      const T bond_old = h_bond[i];
+      const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
+      const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
+      const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
+      const T root_n = std::sqrt(m_c * k_n_damp);
+      const T fn_damp = -(two * beta_n * root_n) * v_n;
+      T fn = touching ? fn_spring + fn_damp : zero;
+      fn = clamp_fn & (fn < zero) ? zero : fn;
+      const T mu = ground ? mu_g : mu_p;
+      const T trial = h_shear[i] - k_s * v_t * dt;
+      const T limit = mu * fn_spring;
+      const bool slip = std::abs(trial) > limit;
+      const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
+      const T fs_spring = touching ? capped : zero;
+      const bool sliding = slip & touching;
+      // sqrt(m_c k_s) = sqrt(m_c k_n / kappa) without a second root unless bonds add stiffness
+      const T root_s = bond_dashpot ? std::sqrt(m_c * k_s_damp) : root_n * root_inv_kappa;
+      T fs_damp = -(two * beta_s * root_s) * v_t;
+      fs_damp = no_slip_damp & sliding ? zero : fs_damp;
+      const T fs = touching ? fs_spring + fs_damp : zero;
+      // --- parallel bond
+      const T fb_n = h_bn[i] - gk_n * v_n * dt;
+      const T fb_s = h_bs[i] - gk_s * v_t * dt;
+      const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
+      const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
+      // R_b / I_b = 1.5 / R_b^2
+      const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
+      const T tau = std::abs(fb_s) * inv_area;
+      const T cf = std::sqrt(fn * fn + fs * fs);
+      T surv, form;
+      if constexpr (SMOOTH) {
+        surv = sigmoid((T(1) - sigma * inv_sigma_b) * inv_w) *
+               sigmoid((T(1) - tau * inv_tau_b) * inv_w);
+        form = sigmoid((cf * inv_Fa - T(1)) * inv_w);
+      } else {
+        surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
+        form = cf > Fa ? T(1) : zero;
+      }
+      T kept = bond_old < surv ? bond_old : surv;
+      kept = valid ? kept : zero;
+      T formed = touching & !ground ? form : zero;
+      kept = kept > floor_ ? kept : zero;
+      formed = after_breakage ? formed * (T(1) - (bond_old - kept)) : formed;
+      formed = form_now ? formed : zero;
+      formed = formed > floor_ ? formed : zero;
+      const T bond = kept > formed ? kept : formed;
+      // --- outputs (padding: zero)
+      const T scale = kept > zero ? T(1) : zero;
+      o_shear[i] = fs_spring;
+      o_bond[i] = bond;
+      o_bn[i] = scale * fb_n;
+      o_bs[i] = scale * fb_s;
+      o_bm[i] = scale * m_b;
+      const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
+      const T ratio = valid ? overlap * inv_rmin : zero;
+      max_ratio = ratio > max_ratio ? ratio : max_ratio;
+      // the owner's share (row i, contiguous) here; the other end's in pass 2
+      const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
+      const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
+      const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
+      const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
+      fx_sum[i] += first ? fx_p : -fx_p;
+      fy_sum[i] += first ? fy_p : -fy_p;
+      t_sum[i] += first ? tq_a : tq_b;
+      FX[i] = first ? -fx_p : fx_p;
+      FY[i] = first ? -fy_p : fy_p;
+      TA[i] = first ? tq_b : tq_a;
+    }
+    // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
+    for (int32_t i = i0; i < i1; ++i) {
+      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+      ax[j] += FX[i]; ay[j] += FY[i]; at[j] += TA[i];
+    }
+  }
+  return max_ratio;
+}
+
+template <typename T, bool SMOOTH, bool BOND_DASHPOT>
+int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, const T* vel,
+             const T* omg, const T* disp, const T* rad, const T* mass, const T* inert,
+             const int32_t* mobile, const int32_t* nbr, const T* nb_rad, const T* nb_mass,
+             const bool* nb_mob, const T* const* hist, const T* par,
+             int32_t step, const int32_t* band, T* pos_o, T* vel_o, T* omg_o, T* disp_o,
+             T* const* hist_o, T* criterion, int64_t block_threads) {
+  const T dt = T(o.dt), L = T(o.length), zero = T(0), inv_L = T(1) / L;
   // shared by the blocks: the owners' sums, the per-disk columns (structure of arrays), and
   // each block's sums of the other ends' shares
   T* fx_sum = scratch<T>(0, n).data();
@@ -273,171 +468,12 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   }
   T ratios[kBlocks];
   const int32_t R32 = int32_t(R), n32 = int32_t(n);
-  auto block = [&](int64_t blk) {
-    // rows [i0, i1) of every column; the other ends' shares into this block's own sums
-    const int32_t i0 = int32_t(blk * R / kBlocks), i1 = int32_t((blk + 1) * R / kBlocks);
-    T* ax_ = acc[blk][0];
-    T* ay_ = acc[blk][1];
-    T* at_ = acc[blk][2];
-    std::fill(ax_, ax_ + n, zero);
-    std::fill(ay_, ay_ + n, zero);
-    std::fill(at_, at_ + n, zero);
-    // this thread's gathers of the other ends (indexed by row, like the table)
-    T* FX = scratch<T>(3, R).data();
-    T* FY = scratch<T>(4, R).data();
-    T* TA = scratch<T>(5, R).data();
-    T* OX = scratch<T>(11, R).data();
-    T* OY = scratch<T>(12, R).data();
-    T* OVX = scratch<T>(13, R).data();
-    T* OVY = scratch<T>(14, R).data();
-    T* OW = scratch<T>(15, R).data();
-    T* OMOB = scratch<T>(16, R).data();
-    T max_ratio = zero;
-    for (int64_t k = 0; k < K; ++k) {
-      const int32_t* nb = nbr + k * R;
-      const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
-      const T* OMASS = nb_mass + k * R;
-      const bool* omob = nb_mob + k * R;
-      const T* h_shear = hist[0] + k * R;
-      const T* h_bond = hist[1] + k * R;
-      const T* h_bn = hist[2] + k * R;
-      const T* h_bs = hist[3] + k * R;
-      const T* h_bm = hist[4] + k * R;
-      T* o_shear = hist_o[0] + k * R;
-      T* o_bond = hist_o[1] + k * R;
-      T* o_bn = hist_o[2] + k * R;
-      T* o_bs = hist_o[3] + k * R;
-      T* o_bm = hist_o[4] + k * R;
-      for (int32_t i = i0; i < i1; ++i) {  // pass 0: gather the other ends (padding: n)
-        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-        OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
-        OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
-      }
-      // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
-  #pragma omp simd reduction(max : max_ratio)
-      for (int32_t i = i0; i < i1; ++i) {
-        // indices as T (exact below 2^24 disks), so that every mask has the width of T
-        const T fj = T(nb[i]);
-        const bool valid = (fj < T(n32)) & (fj >= zero);
-        const bool first = T(i) < fj;  // canonical order: the lower index is end a
-        // both ends' values loaded first, then ordered (a select of loaded values vectorises,
-        // a select of addresses would be a gather)
-        const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
-        const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
-        const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
-        const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
-        const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
-        const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
-        T bx = xa - xb;
-        bx = bx - L * std::rint(bx * inv_L);
-        const T by = ya - yb;
-        // --- kinematics
-        const T sq = bx * bx + by * by;
-        const T root = std::sqrt(sq);
-        const T dist = sq > eps2 ? root : eps;
-        const T inv_dist = T(1) / dist;
-        const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
-        const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
-        const T overlap = (ra + rb) - dist;
-        const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
-        const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
-        const T spin = arm_i * wa + arm_j * wb;
-        const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
-        const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
-        const T vrx = (vxa - vxb) - spin * tx;
-        const T vry = (vya - vyb) - spin * ty;
-        const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
-        // --- linear contact
-        const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
-        const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
-        const bool ground = mob_a * mob_b == zero;
-        const bool touching = (overlap > zero) & valid;
-        const T rmin = ra < rb ? ra : rb;
-        const T inv_sum = T(1) / (ra + rb);
-        const T k_n = E * two * rmin * inv_sum;
-        const T k_s = k_n * inv_kappa;
-        const T m_red = ma * mb / (ma + mb);
-        const T m_c = (ball & ground) ? (mob_a != zero ? ma : mb) : m_red;
-        const T area = two * rmin;
-        const T inertia_b = two_thirds * (rmin * rmin * rmin);
-        const T kbn = Eb * inv_sum;
-        const T kbs = kbn * inv_kappa;
-        const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
-        const T bond_old = h_bond[i];
-        const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
-        const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
-        const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
-        const T root_n = std::sqrt(m_c * k_n_damp);
-        const T fn_damp = -(two * beta_n * root_n) * v_n;
-        T fn = touching ? fn_spring + fn_damp : zero;
-        fn = clamp_fn & (fn < zero) ? zero : fn;
-        const T mu = ground ? mu_g : mu_p;
-        const T trial = h_shear[i] - k_s * v_t * dt;
-        const T limit = mu * fn_spring;
-        const bool slip = std::abs(trial) > limit;
-        const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
-        const T fs_spring = touching ? capped : zero;
-        const bool sliding = slip & touching;
-        // sqrt(m_c k_s) = sqrt(m_c k_n / kappa) without a second root unless bonds add stiffness
-        const T root_s = bond_dashpot ? std::sqrt(m_c * k_s_damp) : root_n * root_inv_kappa;
-        T fs_damp = -(two * beta_s * root_s) * v_t;
-        fs_damp = no_slip_damp & sliding ? zero : fs_damp;
-        const T fs = touching ? fs_spring + fs_damp : zero;
-        // --- parallel bond
-        const T fb_n = h_bn[i] - gk_n * v_n * dt;
-        const T fb_s = h_bs[i] - gk_s * v_t * dt;
-        const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
-        const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
-        // R_b / I_b = 1.5 / R_b^2
-        const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
-        const T tau = std::abs(fb_s) * inv_area;
-        const T cf = std::sqrt(fn * fn + fs * fs);
-        T surv, form;
-        if constexpr (SMOOTH) {
-          surv = sigmoid((T(1) - sigma * inv_sigma_b) * inv_w) *
-                 sigmoid((T(1) - tau * inv_tau_b) * inv_w);
-          form = sigmoid((cf * inv_Fa - T(1)) * inv_w);
-        } else {
-          surv = (sigma < sigma_b) & (tau < tau_b) ? T(1) : zero;
-          form = cf > Fa ? T(1) : zero;
-        }
-        T kept = bond_old < surv ? bond_old : surv;
-        kept = valid ? kept : zero;
-        T formed = touching & !ground ? form : zero;
-        kept = kept > floor_ ? kept : zero;
-        formed = after_breakage ? formed * (T(1) - (bond_old - kept)) : formed;
-        formed = form_now ? formed : zero;
-        formed = formed > floor_ ? formed : zero;
-        const T bond = kept > formed ? kept : formed;
-        // --- outputs (padding: zero)
-        const T scale = kept > zero ? T(1) : zero;
-        o_shear[i] = fs_spring;
-        o_bond[i] = bond;
-        o_bn[i] = scale * fb_n;
-        o_bs[i] = scale * fb_s;
-        o_bm[i] = scale * m_b;
-        const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
-        const T ratio = valid ? overlap * inv_rmin : zero;
-        max_ratio = ratio > max_ratio ? ratio : max_ratio;
-        // the owner's share (row i, contiguous) here; the other end's in pass 2
-        const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
-        const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
-        const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
-        const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
-        fx_sum[i] += first ? fx_p : -fx_p;
-        fy_sum[i] += first ? fy_p : -fy_p;
-        t_sum[i] += first ? tq_a : tq_b;
-        FX[i] = first ? -fx_p : fx_p;
-        FY[i] = first ? -fy_p : fy_p;
-        TA[i] = first ? tq_b : tq_a;
-      }
-      // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
-      for (int32_t i = i0; i < i1; ++i) {
-        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-        ax_[j] += FX[i]; ay_[j] += FY[i]; at_[j] += TA[i];
-      }
-    }
-    ratios[blk] = max_ratio;
+  auto block = [&](int64_t blk) {  // rows [i0, i1) of the table
+    const Rows<T> rows{X, Y, VX, VY, MOB, omg, rad, mass, nbr, nb_rad, nb_mass, nb_mob, hist,
+                       hist_o, fx_sum, fy_sum, t_sum, acc[blk][0], acc[blk][1], acc[blk][2]};
+    ratios[blk] = PairRows<T, SMOOTH, BOND_DASHPOT>(o, par, step, n, K, R,
+                                                    int32_t(blk * R / kBlocks),
+                                                    int32_t((blk + 1) * R / kBlocks), rows);
   };
   Pool::Get().Run(kBlocks, block_threads, block);
   T max_ratio = zero;
