@@ -82,6 +82,23 @@ def test_the_kernels_exp_is_within_two_ulp_over_its_range(dtype):
         native.kernel_exp(np.arange(3))
 
 
+def test_the_built_pair_law_is_vector_code():
+    # The law is written so that GCC vectorises it; session 19's lambda silently stopped that
+    # and the step ran 2.5-2.9 times slower. Packed square roots are the vector form's mark
+    # (the law takes at least one per pair). The double smooth law does not vectorise (its
+    # rounding needs a double -> int64 vector conversion that AVX2 lacks), so it is not required.
+    from snowjax.native.vector_check import pair_law_vectorized
+
+    checks = pair_law_vectorized()
+    if checks is None:
+        pytest.skip("needs x86-64 and objdump")
+    kinds = [f"{t} {r}{d}" for t in ("float", "double") for r in ("exact", "smooth")
+             for d in ("", " bond dashpot")]
+    assert sorted(checks) == sorted(kinds)  # every instantiation found in the library
+    required = [k for k in kinds if not k.startswith("double smooth")]
+    assert {k: checks[k] for k in required} == dict.fromkeys(required, True)
+
+
 @pytest.mark.parametrize("changes", [
     dict(dp_mode=0), dict(dp_mode=1), dict(dp_mode=3), dict(ground_damping_mass="ball"),
     dict(bonded_dashpot="linear+bond"), dict(bond_formation="after-breakage"),

@@ -308,14 +308,24 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
     T* o_bn = hist_o[2] + k * R;
     T* o_bs = hist_o[3] + k * R;
     T* o_bm = hist_o[4] + k * R;
-    for (int32_t i = i0; i < i1; ++i) {  // pass 0: gather the other ends (padding: n)
+    // the rows [lo, hi) between this column's first and last listed pair in [i0, i1): the
+    // padding outside them gets the law's outputs for padding (zeros) without the law. The
+    // table lists a disk's pairs in its first columns, so its last columns are mostly padding.
+    int32_t lo = i0, hi = i1;
+    while (lo < hi && uint32_t(nb[lo]) >= uint32_t(n32)) ++lo;
+    while (hi > lo && uint32_t(nb[hi - 1]) >= uint32_t(n32)) --hi;
+    for (T* out : {o_shear, o_bond, o_bn, o_bs, o_bm}) {
+      std::fill(out + i0, out + lo, zero);
+      std::fill(out + hi, out + i1, zero);
+    }
+    for (int32_t i = lo; i < hi; ++i) {  // pass 0: gather the other ends (padding: n)
       const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
       OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
       OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
     }
     // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
   #pragma omp simd reduction(max : max_ratio)
-    for (int32_t i = i0; i < i1; ++i) {
+    for (int32_t i = lo; i < hi; ++i) {
       // indices as T (exact below 2^24 disks), so that every mask has the width of T
       const T fj = T(nb[i]);
       const bool valid = (fj < T(n32)) & (fj >= zero);
@@ -432,7 +442,7 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       TA[i] = first ? tq_b : tq_a;
     }
     // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
-    for (int32_t i = i0; i < i1; ++i) {
+    for (int32_t i = lo; i < hi; ++i) {
       const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
       ax[j] += FX[i]; ay[j] += FY[i]; at[j] += TA[i];
     }
