@@ -95,9 +95,12 @@ struct Options {
 constexpr int64_t kBlocks = 2;
 
 // Scratch reused across calls (one set per thread and type): no allocation per step.
+// a compacted column's arrays (see PairRows): 14 values per slot, and 5 + 5 history columns
+constexpr int kCompactFirst = 21 + 3 * kBlocks, kCompactArrays = 24;
+
 template <typename T>
 std::vector<T>& scratch(int which, int64_t size) {
-  thread_local std::vector<T> buffers[21 + 3 * kBlocks];
+  thread_local std::vector<T> buffers[kCompactFirst + kCompactArrays];
   std::vector<T>& b = buffers[which];
   if (int64_t(b.size()) < size) b.resize(size);
   return b;
@@ -231,27 +234,27 @@ class Pool {
   std::atomic<uint64_t> generation_{0};
 };
 
-// What one block of the table's rows reads and writes.
+// One run of pair slots, each array indexed by slot: the owner's values (per disk, or gathered
+// for a compacted column), the other end's (gathered), the table's column and its history.
 template <typename T>
-struct Rows {
-  const T *X, *Y, *VX, *VY, *MOB, *omg, *rad, *mass;  // per disk
-  const int32_t* nbr;  // the table [K, R], its copies of the other ends' constants, its history
-  const T *nb_rad, *nb_mass;
-  const bool* nb_mob;
-  const T* const* hist;
-  T* const* hist_o;
-  T *fx_sum, *fy_sum, *t_sum;  // the owners' sums (each block writes its own rows)
-  T *ax, *ay, *at;  // this block's own sums of the other ends' shares
+struct Slots {
+  const T *X, *Y, *VX, *VY, *W, *RAD, *M, *MOB;  // the owner's
+  const T* RI;  // the owner's index as T (compacted slots only)
+  const T *OX, *OY, *OVX, *OVY, *OW, *ORAD, *OMASS, *OMOB;  // the other end's
+  const int32_t* nb;  // the other end's index (padding: n)
+  const T* hi[5];
+  T* ho[5];
+  T *SX, *SY, *ST;  // the owner's sums, added to
+  T *FX, *FY, *TA;  // the other end's shares, written
 };
 
-// The pair law over rows [i0, i1) of every column of the table: the owners' shares into the
-// shared sums, the other ends' into the block's own. Returns the largest overlap ratio. Its
-// inputs are values copied into locals, not a lambda's captures: GCC reloads a captured
-// reference in every iteration (the loop's stores might alias it), and the law's loop then
-// does not vectorise.
-template <typename T, bool SMOOTH, bool BOND_DASHPOT>
-T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, int64_t R,
-           int32_t i0, int32_t i1, const Rows<T> rows) {
+// The pair law over slots [s0, s1): branch-free with contiguous loads, so that it vectorises.
+// Returns the largest overlap ratio. Its inputs are values copied into locals, not a lambda's
+// captures: GCC reloads a captured reference in every iteration (the loop's stores might
+// alias it), and the loop then does not vectorise.
+template <typename T, bool SMOOTH, bool BOND_DASHPOT, bool COMPACT>
+T Law(const Options& o, const T* par, int32_t step, int32_t n32, int32_t s0, int32_t s1,
+      const Slots<T> a) {
   const T dt = T(o.dt), L = T(o.length), half = T(0.5), two = T(2), zero = T(0);
   const T floor_ = T(1e-6), eps = T(1e-9), eps2 = T(1e-9 * 1e-9);
   const T E = par[kE], Eb = par[kEb], kappa = par[kKappa], mu_p = par[kMuP], mu_g = par[kMuG];
@@ -267,75 +270,30 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
   const bool clamp_fn = o.dp_mode == 1 || o.dp_mode == 3;
   const bool no_slip_damp = o.dp_mode == 2 || o.dp_mode == 3;
   const bool after_breakage = o.after_breakage != 0;
-  const T *const X = rows.X, *const Y = rows.Y, *const VX = rows.VX, *const VY = rows.VY;
-  const T *const MOB = rows.MOB, *const omg = rows.omg, *const rad = rows.rad;
-  const T* const mass = rows.mass;
-  const int32_t* const nbr = rows.nbr;
-  const T *const nb_rad = rows.nb_rad, *const nb_mass = rows.nb_mass;
-  const bool* const nb_mob = rows.nb_mob;
-  T *const fx_sum = rows.fx_sum, *const fy_sum = rows.fy_sum, *const t_sum = rows.t_sum;
-  T *const ax = rows.ax, *const ay = rows.ay, *const at = rows.at;
-  const T* hist[5];
-  T* hist_o[5];
-  for (int c = 0; c < 5; ++c) hist[c] = rows.hist[c], hist_o[c] = rows.hist_o[c];
-  const int32_t n32 = int32_t(n);
-  std::fill(ax, ax + n, zero);
-  std::fill(ay, ay + n, zero);
-  std::fill(at, at + n, zero);
-  // this thread's gathers of the other ends (indexed by row, like the table)
-  T* FX = scratch<T>(3, R).data();
-  T* FY = scratch<T>(4, R).data();
-  T* TA = scratch<T>(5, R).data();
-  T* OX = scratch<T>(11, R).data();
-  T* OY = scratch<T>(12, R).data();
-  T* OVX = scratch<T>(13, R).data();
-  T* OVY = scratch<T>(14, R).data();
-  T* OW = scratch<T>(15, R).data();
-  T* OMOB = scratch<T>(16, R).data();
+  const T *const X = a.X, *const Y = a.Y, *const VX = a.VX, *const VY = a.VY, *const W = a.W;
+  const T *const RAD = a.RAD, *const M = a.M, *const MOB = a.MOB, *const RI = a.RI;
+  const T *const OX = a.OX, *const OY = a.OY, *const OVX = a.OVX, *const OVY = a.OVY;
+  const T *const OW = a.OW, *const ORAD = a.ORAD, *const OMASS = a.OMASS, *const OMOB = a.OMOB;
+  const int32_t* const nb = a.nb;
+  const T *const HI0 = a.hi[0], *const HI1 = a.hi[1], *const HI2 = a.hi[2];
+  const T *const HI3 = a.hi[3], *const HI4 = a.hi[4];
+  T *const HO0 = a.ho[0], *const HO1 = a.ho[1], *const HO2 = a.ho[2], *const HO3 = a.ho[3];
+  T *const HO4 = a.ho[4];
+  T *const SX = a.SX, *const SY = a.SY, *const ST = a.ST;
+  T *const FX = a.FX, *const FY = a.FY, *const TA = a.TA;
   T max_ratio = zero;
-  for (int64_t k = 0; k < K; ++k) {
-    const int32_t* nb = nbr + k * R;
-    const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
-    const T* OMASS = nb_mass + k * R;
-    const bool* omob = nb_mob + k * R;
-    const T* h_shear = hist[0] + k * R;
-    const T* h_bond = hist[1] + k * R;
-    const T* h_bn = hist[2] + k * R;
-    const T* h_bs = hist[3] + k * R;
-    const T* h_bm = hist[4] + k * R;
-    T* o_shear = hist_o[0] + k * R;
-    T* o_bond = hist_o[1] + k * R;
-    T* o_bn = hist_o[2] + k * R;
-    T* o_bs = hist_o[3] + k * R;
-    T* o_bm = hist_o[4] + k * R;
-    // the rows [lo, hi) between this column's first and last listed pair in [i0, i1): the
-    // padding outside them gets the law's outputs for padding (zeros) without the law. The
-    // table lists a disk's pairs in its first columns, so its last columns are mostly padding.
-    int32_t lo = i0, hi = i1;
-    while (lo < hi && uint32_t(nb[lo]) >= uint32_t(n32)) ++lo;
-    while (hi > lo && uint32_t(nb[hi - 1]) >= uint32_t(n32)) --hi;
-    for (T* out : {o_shear, o_bond, o_bn, o_bs, o_bm}) {
-      std::fill(out + i0, out + lo, zero);
-      std::fill(out + hi, out + i1, zero);
-    }
-    for (int32_t i = lo; i < hi; ++i) {  // pass 0: gather the other ends (padding: n)
-      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-      OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
-      OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
-    }
-    // pass 1, branch-free with contiguous loads so that it vectorises: the pair law
-  #pragma omp simd reduction(max : max_ratio)
-    for (int32_t i = lo; i < hi; ++i) {
+#pragma omp simd reduction(max : max_ratio)
+  for (int32_t i = s0; i < s1; ++i) {
       // indices as T (exact below 2^24 disks), so that every mask has the width of T
       const T fj = T(nb[i]);
       const bool valid = (fj < T(n32)) & (fj >= zero);
-      const bool first = T(i) < fj;  // canonical order: the lower index is end a
+      const bool first = (COMPACT ? RI[i] : T(i)) < fj;  // canonical order: the lower index is end a
       // both ends' values loaded first, then ordered (a select of loaded values vectorises,
       // a select of addresses would be a gather)
       const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
       const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
-      const T w_i = omg[i], w_o = OW[i], r_i = rad[i], r_o = ORAD[i];
-      const T m_i = mass[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
+      const T w_i = W[i], w_o = OW[i], r_i = RAD[i], r_o = ORAD[i];
+      const T m_i = M[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
       const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
       const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
       T bx = xa - xb;
@@ -373,7 +331,7 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       const T kbn = Eb * inv_sum;
       const T kbs = kbn * inv_kappa;
       const T gk_n = kbn * area, gk_s = kbs * area, gk_rot = kbn * inertia_b;
-      const T bond_old = h_bond[i];
+      const T bond_old = HI1[i];
       const T k_n_damp = bond_dashpot ? k_n + bond_old * gk_n : k_n;
       const T k_s_damp = bond_dashpot ? k_s + bond_old * gk_s : k_s;
       const T fn_spring = touching ? k_n * (overlap > zero ? overlap : zero) : zero;
@@ -382,7 +340,7 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       T fn = touching ? fn_spring + fn_damp : zero;
       fn = clamp_fn & (fn < zero) ? zero : fn;
       const T mu = ground ? mu_g : mu_p;
-      const T trial = h_shear[i] - k_s * v_t * dt;
+      const T trial = HI0[i] - k_s * v_t * dt;
       const T limit = mu * fn_spring;
       const bool slip = std::abs(trial) > limit;
       const T capped = slip ? std::copysign(limit, trial) : trial;  // slip: trial != 0
@@ -394,9 +352,9 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       fs_damp = no_slip_damp & sliding ? zero : fs_damp;
       const T fs = touching ? fs_spring + fs_damp : zero;
       // --- parallel bond
-      const T fb_n = h_bn[i] - gk_n * v_n * dt;
-      const T fb_s = h_bs[i] - gk_s * v_t * dt;
-      const T m_b = h_bm[i] - gk_rot * (wa - wb) * dt;
+      const T fb_n = HI2[i] - gk_n * v_n * dt;
+      const T fb_s = HI3[i] - gk_s * v_t * dt;
+      const T m_b = HI4[i] - gk_rot * (wa - wb) * dt;
       const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
       // R_b / I_b = 1.5 / R_b^2
       const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
@@ -421,11 +379,11 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       const T bond = kept > formed ? kept : formed;
       // --- outputs (padding: zero)
       const T scale = kept > zero ? T(1) : zero;
-      o_shear[i] = fs_spring;
-      o_bond[i] = bond;
-      o_bn[i] = scale * fb_n;
-      o_bs[i] = scale * fb_s;
-      o_bm[i] = scale * m_b;
+      HO0[i] = fs_spring;
+      HO1[i] = bond;
+      HO2[i] = scale * fb_n;
+      HO3[i] = scale * fb_s;
+      HO4[i] = scale * m_b;
       const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
       const T ratio = valid ? overlap * inv_rmin : zero;
       max_ratio = ratio > max_ratio ? ratio : max_ratio;
@@ -434,17 +392,141 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
       const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
       const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
       const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
-      fx_sum[i] += first ? fx_p : -fx_p;
-      fy_sum[i] += first ? fy_p : -fy_p;
-      t_sum[i] += first ? tq_a : tq_b;
+      SX[i] += first ? fx_p : -fx_p;
+      SY[i] += first ? fy_p : -fy_p;
+      ST[i] += first ? tq_a : tq_b;
       FX[i] = first ? -fx_p : fx_p;
       FY[i] = first ? -fy_p : fy_p;
       TA[i] = first ? tq_b : tq_a;
+  }
+  return max_ratio;
+}
+
+// What one block of the table's rows reads and writes.
+template <typename T>
+struct Rows {
+  const T *X, *Y, *VX, *VY, *MOB, *omg, *rad, *mass;  // per disk
+  const int32_t* nbr;  // the table [K, R], its copies of the other ends' constants, its history
+  const T *nb_rad, *nb_mass;
+  const bool* nb_mob;
+  const T* const* hist;
+  T* const* hist_o;
+  T *fx_sum, *fy_sum, *t_sum;  // the owners' sums (each block writes its own rows)
+  T *ax, *ay, *at;  // this block's own sums of the other ends' shares
+};
+
+// A column whose span holds fewer listed pairs than this fraction of its rows is compacted:
+// its pairs are gathered into consecutive slots, stepped, and scattered back, so that the
+// law skips its padding.
+constexpr double kCompactBelow = 0.5;
+
+// The pair law over rows [i0, i1) of every column of the table: the owners' shares into the
+// shared sums, the other ends' into the block's own. Returns the largest overlap ratio.
+template <typename T, bool SMOOTH, bool BOND_DASHPOT>
+T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, int64_t R,
+           int32_t i0, int32_t i1, const Rows<T> rows) {
+  const T zero = T(0);
+  const T *const X = rows.X, *const Y = rows.Y, *const VX = rows.VX, *const VY = rows.VY;
+  const T *const MOB = rows.MOB, *const omg = rows.omg, *const rad = rows.rad;
+  const T* const mass = rows.mass;
+  const int32_t* const nbr = rows.nbr;
+  const T *const nb_rad = rows.nb_rad, *const nb_mass = rows.nb_mass;
+  const bool* const nb_mob = rows.nb_mob;
+  T *const fx_sum = rows.fx_sum, *const fy_sum = rows.fy_sum, *const t_sum = rows.t_sum;
+  T *const ax = rows.ax, *const ay = rows.ay, *const at = rows.at;
+  const int32_t n32 = int32_t(n);
+  std::fill(ax, ax + n, zero);
+  std::fill(ay, ay + n, zero);
+  std::fill(at, at + n, zero);
+  // this thread's slot arrays: the other ends' gathers and shares (dense: indexed by row)
+  T* FX = scratch<T>(3, R).data();
+  T* FY = scratch<T>(4, R).data();
+  T* TA = scratch<T>(5, R).data();
+  T* OX = scratch<T>(11, R).data();
+  T* OY = scratch<T>(12, R).data();
+  T* OVX = scratch<T>(13, R).data();
+  T* OVY = scratch<T>(14, R).data();
+  T* OW = scratch<T>(15, R).data();
+  T* OMOB = scratch<T>(16, R).data();
+  // and a compacted column's: the owner's gathers, its index, the table's values, the sums
+  T* c[kCompactArrays];
+  for (int q = 0; q < kCompactArrays; ++q) c[q] = scratch<T>(kCompactFirst + q, R).data();
+  int32_t* rows_of = scratch<int32_t>(0, R).data();
+  int32_t* c_nb = scratch<int32_t>(1, R).data();
+  T max_ratio = zero;
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* nb = nbr + k * R;
+    const T* ORAD = nb_rad + k * R;  // the table's copies of the other end's constants
+    const T* OMASS = nb_mass + k * R;
+    const bool* omob = nb_mob + k * R;
+    const T* hist[5];
+    T* hist_o[5];
+    for (int q = 0; q < 5; ++q) hist[q] = rows.hist[q] + k * R, hist_o[q] = rows.hist_o[q] + k * R;
+    // the rows [lo, hi) between this column's first and last listed pair in [i0, i1): the
+    // padding outside them gets the law's outputs for padding (zeros) without the law. The
+    // table lists a disk's pairs in its first columns, so its last columns are mostly padding.
+    int32_t lo = i0, hi = i1;
+    while (lo < hi && uint32_t(nb[lo]) >= uint32_t(n32)) ++lo;
+    while (hi > lo && uint32_t(nb[hi - 1]) >= uint32_t(n32)) --hi;
+    for (T* out : hist_o) {
+      std::fill(out + i0, out + lo, zero);
+      std::fill(out + hi, out + i1, zero);
     }
-    // pass 2: the other end's share (padding adds zeros to disk n - 1), branch-free
+    int32_t count = 0;
+    for (int32_t i = lo; i < hi; ++i) count += uint32_t(nb[i]) < uint32_t(n32) ? 1 : 0;
+    if (count >= kCompactBelow * (hi - lo)) {  // dense: every row of the span
+      for (int32_t i = lo; i < hi; ++i) {  // gather the other ends (padding: n)
+        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+        OX[i] = X[j]; OY[i] = Y[j]; OVX[i] = VX[j]; OVY[i] = VY[j]; OW[i] = omg[j];
+        OMOB[i] = omob[i] ? T(1) : zero;  // as T: the law loop's masks have the width of T
+      }
+      const Slots<T> a{X, Y, VX, VY, omg, rad, mass, MOB, nullptr, OX, OY, OVX, OVY, OW, ORAD,
+                       OMASS, OMOB, nb, {hist[0], hist[1], hist[2], hist[3], hist[4]},
+                       {hist_o[0], hist_o[1], hist_o[2], hist_o[3], hist_o[4]},
+                       fx_sum, fy_sum, t_sum, FX, FY, TA};
+      const T r = Law<T, SMOOTH, BOND_DASHPOT, false>(o, par, step, n32, lo, hi, a);
+      max_ratio = r > max_ratio ? r : max_ratio;
+      // the other end's share (padding adds zeros to disk n - 1), branch-free
+      for (int32_t i = lo; i < hi; ++i) {
+        const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
+        ax[j] += FX[i]; ay[j] += FY[i]; at[j] += TA[i];
+      }
+      continue;
+    }
+    // compacted: the listed pairs' rows, in order, and their values in consecutive slots
+    int32_t m = 0;
     for (int32_t i = lo; i < hi; ++i) {
-      const int32_t j = uint32_t(nb[i]) < uint32_t(n32) ? nb[i] : n32 - 1;
-      ax[j] += FX[i]; ay[j] += FY[i]; at[j] += TA[i];
+      rows_of[m] = i;
+      m += uint32_t(nb[i]) < uint32_t(n32) ? 1 : 0;
+    }
+    T *const CX = c[0], *const CY = c[1], *const CVX = c[2], *const CVY = c[3], *const CW = c[4];
+    T *const CR = c[5], *const CM = c[6], *const CMOB = c[7], *const CRI = c[8];
+    T *const CORAD = c[9], *const COMASS = c[10];
+    T *const CSX = c[11], *const CSY = c[12], *const CST = c[13];
+    T* const* const CH = c + 14;  // the history, in and out
+    T* const* const CHO = c + 19;
+    for (int32_t s = 0; s < m; ++s) {
+      const int32_t i = rows_of[s], j = nb[i];
+      CX[s] = X[i]; CY[s] = Y[i]; CVX[s] = VX[i]; CVY[s] = VY[i]; CW[s] = omg[i];
+      CR[s] = rad[i]; CM[s] = mass[i]; CMOB[s] = MOB[i]; CRI[s] = T(i);
+      OX[s] = X[j]; OY[s] = Y[j]; OVX[s] = VX[j]; OVY[s] = VY[j]; OW[s] = omg[j];
+      OMOB[s] = omob[i] ? T(1) : zero;
+      CORAD[s] = ORAD[i]; COMASS[s] = OMASS[i]; c_nb[s] = j;
+      for (int q = 0; q < 5; ++q) CH[q][s] = hist[q][i];
+      CSX[s] = zero; CSY[s] = zero; CST[s] = zero;
+    }
+    const Slots<T> a{CX, CY, CVX, CVY, CW, CR, CM, CMOB, CRI, OX, OY, OVX, OVY, OW, CORAD,
+                     COMASS, OMOB, c_nb, {CH[0], CH[1], CH[2], CH[3], CH[4]},
+                     {CHO[0], CHO[1], CHO[2], CHO[3], CHO[4]},
+                     CSX, CSY, CST, FX, FY, TA};
+    const T r = Law<T, SMOOTH, BOND_DASHPOT, true>(o, par, step, n32, 0, m, a);
+    max_ratio = r > max_ratio ? r : max_ratio;
+    for (T* out : hist_o) std::fill(out + lo, out + hi, zero);
+    for (int32_t s = 0; s < m; ++s) {  // back to the rows, in row order as the dense path
+      const int32_t i = rows_of[s], j = c_nb[s];
+      for (int q = 0; q < 5; ++q) hist_o[q][i] = CHO[q][s];
+      fx_sum[i] += CSX[s]; fy_sum[i] += CSY[s]; t_sum[i] += CST[s];
+      ax[j] += FX[s]; ay[j] += FY[s]; at[j] += TA[s];
     }
   }
   return max_ratio;

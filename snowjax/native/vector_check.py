@@ -5,7 +5,7 @@ the source can silently stop that (session 19's lambda did, and the step ran 2.5
 slower; docs/PERFORMANCE.md). The law takes one square root per pair for the distance and
 more for the dashpots, so its vectorised form holds packed square roots (``sqrtps``/``vsqrtps``
 in float, ``sqrtpd``/``vsqrtpd`` in double) and its scalar form holds none. This reads the
-disassembly of each instantiation of ``PairRows`` with ``objdump``.
+disassembly of each instantiation of ``PairRows`` and ``Law`` with ``objdump``.
 
 Example::
 
@@ -26,9 +26,10 @@ __all__ = ["pair_law_vectorized"]
 
 _PACKED_SQRT = {"float": re.compile(r"\bv?sqrtps\b"), "double": re.compile(r"\bv?sqrtpd\b")}
 # a function's header in `objdump -d -C`: "<address> <float (anonymous namespace)::PairRows<
-# float, true, false>(...)>:"; the template arguments are <T, SMOOTH, BOND_DASHPOT>
-_HEADER = re.compile(r"^[0-9a-f]+ <(?:float|double) .*PairRows<(float|double), (true|false), "
-                     r"(true|false)>\(.*>:$")
+# float, true, false>(...)>:"; the template arguments are <T, SMOOTH, BOND_DASHPOT>, and
+# Law's (inlined into PairRows by GCC 12) add COMPACT
+_HEADER = re.compile(r"^[0-9a-f]+ <(?:float|double) .*(?:PairRows|Law)<(float|double), "
+                     r"(true|false), (true|false)(?:, (?:true|false))?>\(.*>:$")
 
 
 def pair_law_vectorized() -> dict[str, bool] | None:
