@@ -5,7 +5,7 @@ and times, in one process: the batched chunk of 1000 steps (with its rebuild cou
 member's rebuild alone, the snapshots, and the coarse-graining of an average's frames.
 
     python docs/perf/2026-12-22s20_fit_probe.py out/reproduce_s1/scenario_1.nc --batch 4 \
-        --chunks 5 [--devices 2] [--rule exact]
+        --chunks 5 [--devices 2] [--rule exact] [--skin 0.036]
 """
 
 import argparse
@@ -20,6 +20,7 @@ ap.add_argument("--batch", type=int, default=4)
 ap.add_argument("--chunks", type=int, default=5)
 ap.add_argument("--devices", type=int, default=1)
 ap.add_argument("--rule", default="smooth")
+ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: the fit's)")
 ap.add_argument("--frames", type=int, default=50)
 ap.add_argument("--trace", default=None, help="trace one more chunk into this folder and "
                 "print the compiled programs' time by operation")
@@ -40,6 +41,8 @@ from snowjax.setup import build_column  # noqa: E402
 base, spec = fit_settings(False)
 if args.rule != base.rule:
     base = dataclasses.replace(base, rule=args.rule)
+if args.skin is not None:
+    base = dataclasses.replace(base, config=dataclasses.replace(base.config, skin=args.skin))
 ws = warm_start_from_dataset(read_result(args.warm, attrs=()), args.warm)
 column = build_column(base.config, base.seed)
 eng = BatchEngine(column, base)

@@ -125,13 +125,18 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
   }
   for (int64_t b = 0; b < n_bands; ++b) total[b] = total[b] / (count[b] > T(1) ? count[b] : T(1));
   // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
+  // (r2 >= 0, so a max over a kind's disks equals a max over all with the others as 0; as a
+  // plain max reduction the loop vectorises)
   T r2_mobile = T(0), r2_fixed = T(0), adj = T(0);
+  const T* const mean = total.data();
+#pragma omp simd reduction(max : r2_mobile, r2_fixed)
   for (int64_t d = 0; d < n; ++d) {
     const bool m = mob[d] != T(0);
-    const T rx = (m ? disp[2 * d] : T(0)) - total[band[d]], ry = m ? disp[2 * d + 1] : T(0);
+    const T rx = (m ? disp[2 * d] : T(0)) - mean[band[d]], ry = m ? disp[2 * d + 1] : T(0);
     const T r2 = rx * rx + ry * ry;
-    r2_mobile = m && r2 > r2_mobile ? r2 : r2_mobile;
-    r2_fixed = !m && r2 > r2_fixed ? r2 : r2_fixed;
+    const T r2m = m ? r2 : T(0), r2f = m ? T(0) : r2;
+    r2_mobile = r2m > r2_mobile ? r2m : r2_mobile;
+    r2_fixed = r2f > r2_fixed ? r2f : r2_fixed;
   }
   const T r_mobile = std::sqrt(r2_mobile), r_fixed = std::sqrt(r2_fixed);
   for (int64_t b = 0; b + 1 < n_bands; ++b) {
@@ -553,6 +558,7 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   T* acc[kBlocks][3];
   for (int64_t b = 0; b < kBlocks; ++b)
     for (int c = 0; c < 3; ++c) acc[b][c] = scratch<T>(int(21 + 3 * b + c), n).data();
+#pragma omp simd
   for (int64_t d = 0; d < n; ++d) {
     X[d] = pos[2 * d]; Y[d] = pos[2 * d + 1]; VX[d] = vel[2 * d]; VY[d] = vel[2 * d + 1];
     MOB[d] = mobile[d] != 0 ? T(1) : zero;
@@ -570,9 +576,11 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   Pool::Get().Run(kBlocks, block_threads, block);
   T max_ratio = zero;
   for (int64_t b = 0; b < kBlocks; ++b) max_ratio = ratios[b] > max_ratio ? ratios[b] : max_ratio;
-  for (int64_t d = 0; d < n; ++d) {  // the blocks' sums, in block order
-    for (int64_t b = 0; b < kBlocks; ++b) {
-      fx_sum[d] += acc[b][0][d]; fy_sum[d] += acc[b][1][d]; t_sum[d] += acc[b][2][d];
+  for (int64_t b = 0; b < kBlocks; ++b) {  // the blocks' sums, in block order
+    const T *const ax = acc[b][0], *const ay = acc[b][1], *const at = acc[b][2];
+#pragma omp simd
+    for (int64_t d = 0; d < n; ++d) {
+      fx_sum[d] += ax[d]; fy_sum[d] += ay[d]; t_sum[d] += at[d];
     }
   }
   T bad = zero, below = zero;
