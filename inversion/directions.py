@@ -62,7 +62,10 @@ def _at_precision(value: float, std: float) -> str:
 
 
 def constrained_directions(ds) -> list[Direction]:
-    """The constrained directions of a fit Dataset, most constrained first."""
+    """The constrained directions of a fit Dataset, most constrained first (none where its
+    best point misses the data: ``misfit_matches_data`` 0)."""
+    if not int(ds.attrs.get("misfit_matches_data", 1)):
+        return []
     mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
     w = np.asarray(ds["fisher_eigenvalues"].values, float)
     v = np.asarray(ds["fisher_eigenvectors"].values, float)

@@ -60,8 +60,9 @@ def misfit_warning(chi2: float) -> str | None:
         return None
     return (f"warning: chi2 = {chi2:.3g} at the best fit (> {POOR_CHI2:g}): the simulated "
             "profile does not match the data within their errors, so the values above are not a "
-            "fit of this profile (the quick column cannot form the tail's slow flow: "
-            "docs/INVERSION.md, 'Identifiability')")
+            "fit of this profile, and the misfit's curvature there constrains nothing: every "
+            "direction is reported unconstrained, the posterior is the prior box "
+            "(docs/INVERSION.md, 'Identifiability')")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -616,8 +617,12 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     placement = np.zeros((3, 3))
     placement[np.ix_(fr, fr)] = cov_loc
     w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
+    # a best point that misses the data is no minimum of the data's misfit: its curvature
+    # is not a constraint (a twin far from its truth showed it overconfident, issue 15)
+    matches = misfit_warning(float(losses[0])) is None
+    constrained = (w_f > 0) & matches
     with np.errstate(divide="ignore"):
-        inv_w = np.where(w_f > 0, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
+        inv_w = np.where(constrained, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
     var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit
     fisher_var = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
     var_u[fr] = fisher_var + np.diag(cov_loc)
@@ -660,6 +665,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds[f"{name}_start_spread"] = ((), float(spread[k]))
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
+    ds.attrs["misfit_matches_data"] = int(matches)
     partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
     for name, doc in PARTIAL_DOC.items():
         for k, pname in enumerate(PARAMETERS):
@@ -675,7 +681,7 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds.attrs["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     except ImportError:  # pragma: no cover (not on Windows)
         pass
-    ds.attrs["unconstrained_directions"] = int(np.sum(w_f <= 0))
+    ds.attrs["unconstrained_directions"] = int(np.sum(~constrained))
     ds.attrs["free_parameters"] = ",".join(spec.free)
     p = profiles[0]
     if p is not None:
@@ -686,13 +692,13 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds["fit_loss"] = ((), float(losses[0]), {"long_name": "chi2 at the best parameters"})
     log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
                              for k, nm in enumerate(PARAMETERS)) +
-        f" (chi2 {losses[0]:.3f}; {int(np.sum(w_f <= 0))} unconstrained direction(s))")
+        f" (chi2 {losses[0]:.3f}; {int(np.sum(~constrained))} unconstrained direction(s))")
     if (warning := misfit_warning(float(losses[0]))) is not None:
         log(warning)
     fixed = "; ".join(d.words() for d in constrained_directions(ds))
     ds.attrs["constrained_directions"] = fixed
     log(f"what the data fix (u = ln eta_a, ln eta_f, logit mu_g): {fixed or 'nothing'}")
-    if np.any(w_f <= 0):
+    if not np.all(constrained):
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
             ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g} "
                       f"(95 % in {partial['posterior_lo'][k]:.3g} .. "

@@ -177,7 +177,9 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     What the data alone fix is stated per direction, not per parameter
     (:func:`inversion.directions.constrained_directions`); ``docs/INVERSION.md`` says why.
 
-    Works on a fit file written before ``eta_bounds`` was stored (it is then (0.01, 100)).
+    A fit whose best point misses the data (``misfit_matches_data`` 0) gets the prior box
+    alone. Works on a fit file written before ``eta_bounds`` was stored (it is then (0.01,
+    100)).
 
     Example::
 
@@ -192,6 +194,8 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     v = np.asarray(ds["fisher_eigenvectors"].values, float)
     used = np.isfinite(w)
     w, v = w[used], v[:, used]  # [m], [3, m]
+    if not int(ds.attrs.get("misfit_matches_data", 1)):
+        w = np.zeros_like(w)  # a best point that misses the data: the prior box alone
     theta = np.array([float(ds[name]) for name in PARAMETERS])
     u_best = to_unconstrained(theta, mu_bounds)
     jac = jacobian_diag(u_best, mu_bounds)

@@ -143,6 +143,9 @@ def test_constrained_directions_are_the_positive_fisher_modes_with_their_stds():
     ds["u"] = (("iteration", "start", "parameter"), np.stack([u - 0.2 * c, u + 0.2 * c])[None])
     ds.attrs["completed_iterations"] = 1
     assert constrained_directions(ds)[0].std == pytest.approx(0.4 / math.sqrt(2.0))
+    # a best point that misses the data (chi2 > POOR_CHI2) claims no direction at all
+    ds.attrs["misfit_matches_data"] = 0
+    assert constrained_directions(ds) == []
 
 
 def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_not():
@@ -194,6 +197,14 @@ def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_
     assert got["posterior_std"][2] == 0.3 and got["u_posterior_std"][2] == 0.9
     assert got["posterior_std"][0] == pytest.approx(
         physical_std(u, np.sqrt(prior), eta_bounds=box)[0], rel=1e-12)
+    # a best point that misses the data: the data's curvature there is dropped, and every
+    # parameter gets the prior box alone
+    ds = _fisher_ds(np.diag([0.0, -1.0, 400.0]), theta)
+    ds.attrs["misfit_matches_data"] = 0
+    got = partial_uncertainties(ds)
+    np.testing.assert_allclose(got["u_posterior_std"], np.sqrt(prior), rtol=1e-10)
+    np.testing.assert_allclose(got["posterior_std"], physical_std(u, np.sqrt(prior),
+                                                                  eta_bounds=box), rtol=1e-12)
 
 
 def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
@@ -298,6 +309,7 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     std)."""
     ds, profile, *_ = twin
     assert ds.attrs["status"] == "complete"
+    assert int(ds.attrs["misfit_matches_data"]) == 1, float(ds["fit_loss"])
     w = ds["fisher_eigenvalues"].values
     assert int(ds.attrs["unconstrained_directions"]) == int(np.sum(w <= 0))
     for k, name in enumerate(("eta_a", "eta_f", "mu_g")):
