@@ -42,7 +42,7 @@ from inversion.uncertainty import (
 from snowjax.plot import plot_fit
 
 __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvature_donor",
-           "PARAMETERS", "misfit_warning",
+           "PARAMETERS", "misfit_warning", "claimed_modes",
            # re-exported from their own modules, for existing imports
            "to_unconstrained", "to_physical", "jacobian_diag", "antithetic_gradient",
            "quadratic_hessian", "location_covariance", "partial_uncertainties", "plot_fit"]
@@ -63,6 +63,19 @@ def misfit_warning(chi2: float) -> str | None:
             "fit of this profile, and the misfit's curvature there constrains nothing: every "
             "direction is reported unconstrained, the posterior is the prior box "
             "(docs/INVERSION.md, 'Identifiability')")
+
+
+def claimed_modes(eigenvalues, chi2: float) -> np.ndarray:
+    """Which Fisher modes a fit reports as constrained: those with eigenvalue > 0, and none
+    where the best point misses the data (:func:`misfit_warning`): that point is no minimum of
+    the data's misfit, so its curvature is no constraint (a twin far from its truth showed it
+    overconfident, issue 15).
+
+    Example::
+
+        claimed_modes([-1.0, 2.0, 5.0], 0.3)  # [False, True, True]
+    """
+    return (np.asarray(eigenvalues, float) > 0) & (misfit_warning(chi2) is None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -617,10 +630,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     placement = np.zeros((3, 3))
     placement[np.ix_(fr, fr)] = cov_loc
     w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
-    # a best point that misses the data is no minimum of the data's misfit: its curvature
-    # is not a constraint (a twin far from its truth showed it overconfident, issue 15)
+    constrained = claimed_modes(w_f, float(losses[0]))
     matches = misfit_warning(float(losses[0])) is None
-    constrained = (w_f > 0) & matches
     with np.errstate(divide="ignore"):
         inv_w = np.where(constrained, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
     var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit

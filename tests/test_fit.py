@@ -725,3 +725,10 @@ def test_a_best_fit_that_misses_the_data_is_said_to_miss_it():
     assert misfit_warning(0.19) is None and misfit_warning(POOR_CHI2) is None
     assert "does not match the data" in misfit_warning(298.0)
     assert misfit_warning(float("nan")) is not None  # no chi2 at all is not a match either
+    # and such a best point claims no constrained mode, whatever its curvature
+    from inversion.fit import claimed_modes
+
+    w = [-1.0, 0.0, 2.0, 5.0]
+    assert claimed_modes(w, 0.3).tolist() == [False, False, True, True]
+    assert claimed_modes(w, POOR_CHI2).tolist() == [False, False, True, True]
+    assert not claimed_modes(w, 4.7).any() and not claimed_modes(w, float("nan")).any()
