@@ -36,7 +36,7 @@ def pair_law_vectorized() -> dict[str, bool] | None:
     """For each instantiation of the pair law, whether its machine code has packed square roots.
 
     Keys are ``"<float|double> <exact|smooth>[ bond dashpot]"``. None where the check cannot be
-    made: not x86-64, no ``objdump``, or no native library.
+    made (not x86-64, or no ``objdump``); RuntimeError where the native kernel did not build.
 
     Example::
 
