@@ -679,7 +679,25 @@ def test_failed_members_continue_from_a_healthy_member_of_their_start():
     assert heal_states(states, np.ones(12), 4) is None
 
 
-def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
+QUICK_CLI_FIT = ["--quick", "--starts", "1,1,0.4", "--max-iter", "1", "--pairs", "1",
+                 "--spinup", "0.2", "--cpu-devices", "0"]
+
+
+@pytest.fixture(scope="module")
+def run_file(tmp_path_factory):
+    """A quick scenario 1 run written by ``snowjax run`` (0.6 s of flow)."""
+    from typer.testing import CliRunner
+
+    from snowjax.cli import app
+
+    truth = tmp_path_factory.mktemp("run") / "truth.nc"
+    res = CliRunner().invoke(app, ["run", "--scenario", "1", "--quick", "--t-max", "0.6",
+                                   "--out", str(truth), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    return truth
+
+
+def test_a_run_file_is_a_fit_target_from_the_command_line(run_file, tmp_path):
     """run -> fit, the twin workflow: the run file's empty bins are dropped with a log line, its
     flow height is the dense-layer height, and the fit records that its target is a simulation
     and which parameters made it."""
@@ -689,11 +707,8 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
     from snowjax.cli import app
     from snowjax.io import read_dataset
 
-    truth = tmp_path / "truth.nc"
+    truth = run_file
     cli = CliRunner()
-    res = cli.invoke(app, ["run", "--scenario", "1", "--quick", "--t-max", "0.6", "--out",
-                           str(truth), "--no-progress"])
-    assert res.exit_code == 0, res.output
     run = read_dataset(truth)
     # a bin a fit cannot use: no finite velocity, or no positive spread (a bin one disk
     # crossed once has a velocity and a zero spread)
@@ -707,9 +722,8 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
     assert prof.dense_height_m == pytest.approx(run.attrs["flow_height_m"])
     assert prof.provenance.startswith("simulation, not field data")
     assert dict(prof.extra)["truth_mu_g"] == "0.5"
-    res = cli.invoke(app, ["fit", str(truth), "--quick", "--out", str(tmp_path / "fit.nc"),
-                           "--starts", "1,1,0.4", "--max-iter", "1", "--pairs", "1",
-                           "--spinup", "0.2", "--cpu-devices", "0"])
+    res = cli.invoke(app, ["fit", str(truth), "--out", str(tmp_path / "fit.nc"),
+                           *QUICK_CLI_FIT])
     assert res.exit_code == 0, res.output
     assert "dropped" in res.output
     fitted = read_dataset(tmp_path / "fit.nc")
@@ -717,6 +731,43 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(tmp_path):
     assert fitted.attrs["profile_truth_mu_g"] == "0.5"
     assert int(fitted.attrs["completed_iterations"]) == 1
     assert load_profile(truth).height.size == prof.height.size  # the loader takes the same path
+
+
+def test_a_fit_that_cannot_reach_its_data_claims_nothing_from_the_command_line(run_file,
+                                                                                tmp_path):
+    """End to end through the fit's last stage: a target four times faster than any flow the
+    quick column makes at these settings leaves the best chi2 far above POOR_CHI2, so the file
+    says the misfit does not match, claims no direction, and gives each parameter the prior
+    box alone (a curvature batch run at such a point had claimed directions, issue 15)."""
+    from typer.testing import CliRunner
+
+    from inversion.fit import POOR_CHI2
+    from inversion.uncertainty import physical_std, prior_variance
+    from snowjax.cli import app
+    from snowjax.io import read_dataset, write_dataset
+
+    run = read_dataset(run_file)
+    fast = tmp_path / "fast.nc"
+    write_dataset(run.assign(velocity=4.0 * run["velocity"]), fast)
+    res = CliRunner().invoke(app, ["fit", str(fast), "--out", str(tmp_path / "fit.nc"),
+                                   *QUICK_CLI_FIT])
+    assert res.exit_code == 0, res.output
+    assert "does not match the data" in res.output
+    assert "what the data fix (u = ln eta_a, ln eta_f, logit mu_g): nothing" in res.output
+    ds = read_dataset(tmp_path / "fit.nc")
+    assert float(ds["fit_loss"]) > POOR_CHI2
+    assert int(ds.attrs["misfit_matches_data"]) == 0
+    assert ds.attrs["constrained_directions"] == "" and constrained_directions(ds) == []
+    assert int(ds.attrs["unconstrained_directions"]) == 3
+    spec = json.loads(ds.attrs["snowjax_fit"])
+    theta = np.array([float(ds[n]) for n in PARAMETERS])
+    u = to_unconstrained(theta, tuple(spec["mu_bounds"]))
+    box_std = np.sqrt(prior_variance(tuple(spec["mu_bounds"]), tuple(spec["eta_bounds"])))
+    box = physical_std(u, box_std, tuple(spec["mu_bounds"]), tuple(spec["eta_bounds"]))
+    for k, name in enumerate(PARAMETERS):
+        assert not np.isfinite(float(ds[f"{name}_std"])), name  # one start: no spread either
+        np.testing.assert_allclose(float(ds[f"u_{name}_posterior_std"]), box_std[k], rtol=1e-9)
+        np.testing.assert_allclose(float(ds[f"{name}_posterior_std"]), box[k], rtol=1e-9)
 
 
 def test_a_best_fit_that_misses_the_data_is_said_to_miss_it():
