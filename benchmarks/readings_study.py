@@ -30,7 +30,7 @@ import threading
 import time
 from pathlib import Path
 
-from snowjax.readings import READINGS, parse_settings, score_readings
+from snowjax.readings import LOOP_READINGS, READINGS, parse_settings, score_readings
 
 SNOWJAX = [str(Path(sys.executable).with_name("snowjax"))]
 
@@ -145,9 +145,14 @@ def main(argv=None):
                          "run, so a study resumes across kernels)")
     a = ap.parse_args(argv)
     readings = [r for r in a.readings.split(",") if r]
-    unknown = sorted(set(readings) - set(READINGS))
+    unknown = sorted(set(readings) - set(READINGS) - set(LOOP_READINGS))
     if unknown:
-        ap.error(f"unknown reading(s) {unknown}; allowed: {sorted(READINGS)}")
+        ap.error(f"unknown reading(s) {unknown}; allowed: {sorted(READINGS)} and, with "
+                 f"--summary-only, {sorted(LOOP_READINGS)}")
+    loops = sorted(set(readings) & set(LOOP_READINGS))
+    if loops and not a.summary_only:
+        ap.error(f"reading(s) {loops} run with their own study ({LOOP_READINGS[loops[0]]}); "
+                 "score them with --summary-only")
     scenarios = [int(n) for n in a.scenarios.split(",")]
     if not set(scenarios) <= set(range(1, 8)):
         ap.error(f"scenarios must be in 1..7, got {scenarios}")
@@ -160,7 +165,7 @@ def main(argv=None):
         with open(a.out / "runs.jsonl", "a") as f:
             for d in done:
                 f.write(json.dumps(d) + "\n")
-    rebuild_tables(a.out, readings, a.seeds, a.quick)
+    rebuild_tables(a.out, [r for r in readings if r in READINGS], a.seeds, a.quick)
     scores = score_readings(a.out, readings)
     print(json.dumps({"study": "readings", "wall_s": round(wall, 1), "runs": len(done),
                       "scores": scores}))

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["READINGS", "TOLERANCE", "parse_settings", "score_row", "score_readings",
-           "verdicts"]
+__all__ = ["READINGS", "LOOP_READINGS", "TOLERANCE", "parse_settings", "score_row",
+           "score_readings", "verdicts"]
 
 READINGS: dict[str, tuple[str, ...]] = {
     "baseline": (),
@@ -41,6 +41,13 @@ READINGS: dict[str, tuple[str, ...]] = {
 formation checked every 10 steps, (c0)/(c05) moment contribution factor 0 / 0.5, (d) ks/kn =
 0.5 (kn/ks = 2), (e) PFC's automatic time step, (f) the dashpot of bonded contacts from linear
 plus bond stiffness. Reading (b), the measured <sigma>, needs :mod:`snowjax.sigma_loop`."""
+
+LOOP_READINGS: dict[str, str] = {
+    "b": "<sigma> measured in the steady flow, F_a and sigma_b iterated to it "
+         "(benchmarks/sigma_reading.py)",
+}
+"""Readings that are a loop of runs, not ``--set`` arguments: name -> what they are. Their
+directories hold a ``table.csv`` written by their own study, which the score reads alike."""
 
 TOLERANCE = 0.25
 """Largest relative difference from the paper's velocity that counts as agreement [-]."""
@@ -187,7 +194,9 @@ def score_readings(out: Path, readings) -> dict:
     for name, t in tables.items():
         sc = scores[name]
         cells = [_cell(t[k]) if k in t else "" for k in keys]
-        lines.append(f"| {name} ({', '.join(READINGS[name]) or 'defaults'}) | "
+        label = LOOP_READINGS[name] if name in LOOP_READINGS else (
+            ", ".join(READINGS[name]) or "defaults")
+        lines.append(f"| {name} ({label}) | "
                      + " | ".join(cells)
                      + f" | {sc['agree']}/{sc['scenarios']} | {sc['shape_mismatches']} | "
                      f"{sc['log_error']}" + (f" ({sc['not_moving']} stopped where the paper "

@@ -49,13 +49,15 @@ class SigmaCalibration(NamedTuple):
 
 def calibrate_sigma(spec: RunSpec, tolerance: float = 0.05, max_runs: int = 5,
                     progress: bool = False, log: Callable[[str], None] = print,
-                    **run_kwargs) -> SigmaCalibration:
+                    warm_start=None, **run_kwargs) -> SigmaCalibration:
     """Iterate <sigma> to the steady flow's own depth-averaged stress.
 
     Args:
       spec: the run (its protocol is used for every run; ``spec.sigma_ref`` starts the loop,
         None: the lithostatic estimate); tolerance: relative |measured - used| / used at which
-        it stops; max_runs: most runs; run_kwargs: passed to :func:`snowjax.run.run`.
+        it stops; max_runs: most runs; warm_start: the first run's start (a final state of
+        the same column, e.g. a finished run under the previous <sigma>; None: the spec's
+        start); run_kwargs: passed to :func:`snowjax.run.run`.
     """
     from .run import run
 
@@ -63,7 +65,7 @@ def calibrate_sigma(spec: RunSpec, tolerance: float = 0.05, max_runs: int = 5,
         raise ValueError(f"calibrate_sigma: tolerance must be > 0, got {tolerance}")
     if int(max_runs) < 1:
         raise ValueError(f"calibrate_sigma: max_runs must be >= 1, got {max_runs}")
-    history, warm, current = [], None, spec
+    history, warm, current = [], warm_start, spec
     for k in range(int(max_runs)):
         res = run(current, progress=progress, warm_start=warm, **run_kwargs)
         if res.profiles is None:

@@ -7,7 +7,14 @@ import math
 import pytest
 
 from snowjax.catalogue import FULL, with_reading
-from snowjax.readings import READINGS, TOLERANCE, parse_settings, score_readings, score_row
+from snowjax.readings import (
+    LOOP_READINGS,
+    READINGS,
+    TOLERANCE,
+    parse_settings,
+    score_readings,
+    score_row,
+)
 
 
 def _row(slip, surface, shape_match="yes", spread=("", ""), paper=(7.0, 33.0)):
@@ -57,13 +64,14 @@ def test_every_named_reading_is_a_valid_setting(name):
 def test_score_readings_writes_a_readings_table(tmp_path):
     cols = list(_row(1, 1))
     for name, rows in {"baseline": [_row(6.9, 34.0), _row(7.0, 50.0) | {"row": "scenario_2"}],
-                       "c0": [_row(1.0, 2.0, shape_match="no")]}.items():
+                       "c0": [_row(1.0, 2.0, shape_match="no")],
+                       "b": [_row(5.2, 26.0, paper=(5.0, 25.0)) | {"row": "scenario_2"}]}.items():
         (tmp_path / name).mkdir()
         with open(tmp_path / name / "table.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols)
             w.writeheader()
             w.writerows(rows)
-    scores = score_readings(tmp_path, ["baseline", "c0", "a"])  # "a" has no table: left out
+    scores = score_readings(tmp_path, ["baseline", "c0", "a", "b"])  # "a" has no table
     assert scores["baseline"]["agree"] == 1 and scores["baseline"]["scenarios"] == 2
     assert scores["c0"] == dict(agree=0, shape_mismatches=1, scenarios=1, not_moving=0,
                                 baseline_agree_same_rows=1,
@@ -71,6 +79,10 @@ def test_score_readings_writes_a_readings_table(tmp_path):
     assert "a" not in scores
     md = (tmp_path / "readings.md").read_text()
     assert "| baseline (defaults) |" in md and "| c0 (bond_moment_factor=0) |" in md
+    # a loop reading (its own study wrote its table) is scored alike, under its description,
+    # and a scenario it brings within tolerance is reproduced under it
+    assert scores["b"]["agree"] == 1 and f"| b ({LOOP_READINGS['b']}) |" in md
+    assert "- scenario_2: reproduced under reading b" in md
 
 
 def _bonds_dataset(fb_n, m_b, bonded, factor=1.0):

@@ -191,6 +191,13 @@ def test_the_measured_sigma_loop_converges_on_a_small_column():
     assert float(p.bond_force) == pytest.approx(cal.sigma_ref * 2 * r_mean / 2.2, rel=1e-6)
     assert float(p.bond_strength) == pytest.approx(cal.sigma_ref / 0.9, rel=1e-6)
     assert cal.result.spec.sigma_ref == cal.sigma_ref
+    # the loop can start from a finished run's state (reading b after a lithostatic study):
+    # time goes on from it, and a state already at its fixed point converges in one run
+    again = calibrate_sigma(dataclasses.replace(spec, sigma_ref=cal.sigma_ref), max_runs=1,
+                            warm_start=cal.result.final_state, log=lambda s: None)
+    assert float(again.result.final_state.time) == pytest.approx(
+        float(cal.result.final_state.time) + 1.5, abs=1e-3)
+    assert again.converged and again.history[0][0] == cal.sigma_ref
 
 
 def test_measured_sigma_is_the_mean_pressure_below_the_flow_height():
