@@ -14,14 +14,17 @@ run itself, and it is copied. Each job is one process pinned to a core (``--work
 time); a job whose ``OUT/<key>.nc`` exists is skipped, so the study resumes. The result files
 carry ``sigma_history`` (JSON [[used, measured], ...] Pa, the baseline's first) and
 ``sigma_converged``; ``OUT/table.csv`` is the reproduction table of these runs (means and
-spreads over the seeds), for ``benchmarks/readings_study.py --summary-only``. One JSON line
-per job, then one for the study.
+spreads over the seeds), for ``benchmarks/readings_study.py --summary-only``. ``--control``
+continues every baseline run the same way with its own <sigma> (into another ``--out``), so
+that the difference to reading (b) is the <sigma> alone. One JSON line per job, then one for
+the study.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue
 import subprocess
@@ -40,8 +43,10 @@ def job_of(key: str, seeds: int):
     raise SystemExit(f"no job {key!r} in the full reproduction")
 
 
-def one(baseline: Path, out: Path, key: str, seeds: int, tolerance: float, max_runs: int) -> dict:
-    """Run (or copy) job ``key`` under reading (b); returns its JSON record."""
+def one(baseline: Path, out: Path, key: str, seeds: int, tolerance: float, max_runs: int,
+        control: bool = False) -> dict:
+    """Run (or copy) job ``key`` under reading (b), or its control (one run continued from the
+    same state with the baseline's own <sigma>); returns its JSON record."""
     import dataclasses
     from types import SimpleNamespace
 
@@ -67,15 +72,21 @@ def one(baseline: Path, out: Path, key: str, seeds: int, tolerance: float, max_r
                                          pressure=src["pressure"].values,
                                          flow_height=float(src.attrs["flow_height_m"])))
     history = [(used, got)]
-    if abs(got - used) <= tolerance * used:
+    if control:  # the same continuation, <sigma> unchanged: what (b) changes beyond it
+        cal = calibrate_sigma(dataclasses.replace(spec, sigma_ref=used), tolerance=math.inf,
+                              max_runs=1, warm_start=warm_start_from_dataset(src),
+                              log=lambda s: print(f"{key} (control): {s}", flush=True))
+        history += cal.history
+        converged, runs, res = False, 1, cal.result
+    elif abs(got - used) <= tolerance * used:
         ds, converged, runs = src, True, 0
     else:
         cal = calibrate_sigma(dataclasses.replace(spec, sigma_ref=got), tolerance=tolerance,
                               max_runs=max_runs, warm_start=warm_start_from_dataset(src),
                               log=lambda s: print(f"{key}: {s}", flush=True))
         history += cal.history
-        converged, runs = cal.converged, len(cal.history)
-        res = cal.result
+        converged, runs, res = cal.converged, len(cal.history), cal.result
+    if runs:
         ds = add_final_state(result_to_dataset(res), res.final_state, res.final_mobile)
         rec = json.loads(src.attrs["reproduce_job"])
         rec["spec"] = json.loads(spec_to_json(res.spec))
@@ -87,9 +98,10 @@ def one(baseline: Path, out: Path, key: str, seeds: int, tolerance: float, max_r
     ds = ds.copy()
     ds.attrs["sigma_history"] = json.dumps([[round(u, 2), round(m, 2)] for u, m in history])
     ds.attrs["sigma_converged"] = int(converged)
-    ds.attrs["sigma_reading"] = (f"measured (reading b): <sigma> iterated to the steady flow's "
-                                 f"depth-averaged stress within {tolerance:g}, from "
-                                 f"{baseline / key}.nc")
+    ds.attrs["sigma_reading"] = (
+        f"control: continued from {baseline / key}.nc with its own <sigma>" if control else
+        f"measured (reading b): <sigma> iterated to the steady flow's depth-averaged stress "
+        f"within {tolerance:g}, from {baseline / key}.nc")
     write_dataset(ds, out / f"{key}.nc")
     return {"job": key, "row": job.row, "sigma_history": json.loads(ds.attrs["sigma_history"]),
             "converged": bool(converged), "new_runs": runs, "status": ds.attrs["status"],
@@ -118,12 +130,14 @@ def main(argv=None):
     ap.add_argument("--tolerance", type=float, default=0.05)
     ap.add_argument("--max-runs", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--control", action="store_true", help="run the control instead: each "
+                    "baseline run continued as long, with its own <sigma>")
     ap.add_argument("--job", help=argparse.SUPPRESS)  # one job, in this process
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     if a.job:
-        print(json.dumps(one(a.baseline, a.out, a.job, a.seeds, a.tolerance, a.max_runs)),
-              flush=True)
+        print(json.dumps(one(a.baseline, a.out, a.job, a.seeds, a.tolerance, a.max_runs,
+                             a.control)), flush=True)
         return
     keys = [f"scenario_{n}" + ("" if s == 0 else f"_seed{s}")
             for s in range(a.seeds) for n in a.scenarios.split(",")]
@@ -138,7 +152,7 @@ def main(argv=None):
         core = free.get()  # a core no other job holds
         cmd = [sys.executable, __file__, "--baseline", str(a.baseline), "--out", str(a.out),
                "--seeds", str(a.seeds), "--tolerance", str(a.tolerance), "--max-runs",
-               str(a.max_runs), "--job", key]
+               str(a.max_runs), "--job", key] + (["--control"] if a.control else [])
         env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
         try:
             p = subprocess.run(["taskset", "-c", str(core)] + cmd, env=env,
