@@ -30,11 +30,12 @@ import xarray as xr
 from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.directions import constrained_directions
 from inversion.estimators import antithetic_gradient, quadratic_hessian
-from inversion.misfit import SimulatedProfile, dense_layer, make_misfit
+from inversion.misfit import SimulatedProfile, dense_layer, make_misfit, misfit_terms
 from inversion.profiles import VelocityProfile
 from inversion.uncertainty import (
     ETA_BOUNDS,
     PARTIAL_DOC,
+    effective_points,
     location_covariance,
     partial_uncertainties,
     physical_std,
@@ -203,6 +204,7 @@ class Evaluator:
             column = build_column(base.config, base.seed)
         self.engine = BatchEngine(column, base)
         self.config = base.config
+        self.profile = profile
         self.misfit = make_misfit(profile, height_mode=spec.height_mode,
                                   floor_m_s=spec.floor_m_s)
         self.n_data = int(dense_layer(profile)[1].shape[0])
@@ -629,7 +631,18 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     h[np.ix_(fr, fr)] = h_free
     placement = np.zeros((3, 3))
     placement[np.ix_(fr, fr)] = cov_loc
-    w_f, v_f = np.linalg.eigh(0.5 * ev.n_data * h_free)
+    # the Fisher information counts the independent points the residuals hold: a smooth
+    # misfit of K bins (neighbours correlated) carries K_eff << K (docs/INVERSION.md)
+    k_eff, rho = float(ev.n_data), math.nan
+    if profiles[0] is not None:
+        p0 = profiles[0]
+        terms = misfit_terms(SimulatedProfile(jnp.asarray(p0.height), jnp.asarray(p0.velocity),
+                                              jnp.asarray(p0.velocity_std),
+                                              jnp.asarray(p0.flow_height)),
+                             ev.profile, height_mode=spec.height_mode,
+                             floor_m_s=spec.floor_m_s)
+        k_eff, rho = effective_points(np.asarray(terms.residual) / np.asarray(terms.sigma))
+    w_f, v_f = np.linalg.eigh(0.5 * k_eff * h_free)
     constrained = claimed_modes(w_f, float(losses[0]))
     matches = misfit_warning(float(losses[0])) is None
     with np.errstate(divide="ignore"):
@@ -677,6 +690,9 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
                                              if np.isfinite(spread[k]) else 0.0)))
     ds.attrs["misfit_matches_data"] = int(matches)
+    ds.attrs["data_points"] = int(ev.n_data)
+    ds.attrs["effective_data_points"] = k_eff  # the Fisher's K: K (1 - rho) / (1 + rho)
+    ds.attrs["residual_lag1_correlation"] = rho
     partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
     for name, doc in PARTIAL_DOC.items():
         for k, pname in enumerate(PARAMETERS):

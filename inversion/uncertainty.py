@@ -20,11 +20,35 @@ from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.estimators import minimum_location, quadratic_fit
 
 __all__ = ["location_covariance", "partial_uncertainties", "prior_variance", "physical_std",
-           "physical_interval", "PARTIAL_DOC", "ETA_BOUNDS"]
+           "physical_interval", "effective_points", "PARTIAL_DOC", "ETA_BOUNDS"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
 ETA_BOUNDS = (0.01, 100.0)
 """The default prior box of eta_a and eta_f (``FitSpec.eta_bounds``; files written before it)."""
+
+
+def effective_points(z) -> tuple[float, float]:
+    """(K_eff, rho): how many independent points K residuals hold when neighbours correlate.
+
+    ``z``: [K] normalised residuals (residual / sigma) in height order. rho is their lag-1
+    autocorrelation (0 where negative or undefined); K_eff = K (1 - rho) / (1 + rho), the
+    effective sample size of an AR(1) sequence, at least 1 (Bretherton et al. 1999, J. Climate
+    12, Eq. 31). ``docs/INVERSION.md`` says why the fit's Fisher information uses it.
+
+    Example::
+
+        effective_points(np.sin(np.linspace(0, 3, 40)))   # smooth: 2.3 points, not 40
+    """
+    z = np.asarray(z, float)
+    z = z[np.isfinite(z)]
+    k = z.size
+    if k < 3:
+        return float(max(k, 1)), 0.0
+    c = z - z.mean()
+    den = float(c @ c)
+    rho = float(c[:-1] @ c[1:]) / den if den > 0 else 0.0
+    rho = min(max(rho, 0.0), 1.0)
+    return float(max(1.0, k * (1.0 - rho) / (1.0 + rho))), rho
 
 
 def location_covariance(d, loss):

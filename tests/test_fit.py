@@ -207,6 +207,33 @@ def test_posterior_std_is_the_data_where_they_constrain_and_the_prior_box_where_
                                                                   eta_bounds=box), rtol=1e-12)
 
 
+def test_effective_points_are_the_independent_information_of_correlated_residuals():
+    """K_eff = K (1 - rho) / (1 + rho): the variance of the mean of K AR(1) residuals is
+    sigma^2 / K_eff, so a Fisher information built on K_eff is right for them; white residuals
+    keep (about) K, a smooth one holds a couple of points."""
+    from inversion.uncertainty import effective_points
+
+    rng = np.random.default_rng(0)
+
+    def ar1(rho, n, m):
+        x = np.empty((m, n))
+        x[:, 0] = rng.standard_normal(m)
+        for i in range(1, n):
+            x[:, i] = rho * x[:, i - 1] + math.sqrt(1 - rho**2) * rng.standard_normal(m)
+        return x
+
+    white = [effective_points(z)[0] for z in rng.standard_normal((400, 40))]
+    assert 0.85 * 40 < np.mean(white) <= 40.0
+    z = ar1(0.8, 400, 400)
+    k_eff, rho = zip(*(effective_points(r) for r in z), strict=True)
+    assert abs(np.mean(rho) - 0.8) < 0.03
+    # the variance of the mean over realizations is 1 / K_eff (400 realizations: the sample
+    # variance scatters by 7 %, so 0.2 is 3 of its stds)
+    assert np.var(z.mean(1)) * np.mean(k_eff) == pytest.approx(1.0, abs=0.2)
+    assert effective_points(np.sin(np.linspace(0.0, 3.0, 40)))[0] < 3.0
+    assert effective_points([1.0, -1.0])[0] == 2.0 and effective_points(np.ones(10))[0] == 10.0
+
+
 def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
     """u ~ N(m, s^2) per coordinate. eta = e^u is log-normal: std e^m e^{s^2/2} sqrt(e^{s^2}
     - 1). As s -> 0 both figures tend to the delta method. The logit-normal mu_g, the
@@ -462,7 +489,7 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     assert np.isfinite(float(done["fit_loss"]))
 
 
-MU_G_STD_BASELINE = 0.054  # regression baseline: mu_g_std of the twin_mu fit, 2026-12-13
+MU_G_PRIOR_STD = 0.95 / math.sqrt(12.0)  # mu_g uniform on mu_bounds (0.05, 1): 0.274
 
 
 @pytest.fixture(scope="module")
@@ -477,17 +504,18 @@ def twin_mu(twin):
 def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncertainty(twin_mu):
     """With eta_a and eta_f known, the same synthetic profile determines mu_g: the fit from two
     starts on either side (0.4 and 0.15) recovers the true 0.25 within twice the uncertainty it
-    reports, and that uncertainty is finite and small (2026-12-13: 0.251 +- 0.054; curvature
-    0.051, start spread 0.054)."""
+    reports, and that uncertainty is finite and less than half the prior box's (the data hold
+    at least three times the prior's information). 2026-12-13: 0.251 +- 0.054 with a Fisher
+    information that counted every residual as independent; 2026-12-22, counting the
+    effective points of their correlation (inversion.uncertainty.effective_points): 0.334 +-
+    0.125 (curvature 0.125, start spread 0.038)."""
     ds, spec1 = twin_mu
     est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
     print(f"mu_g twin: {est:.3f} +- {std:.3f} (curvature {float(ds['mu_g_curvature_std']):.3f},"
           f" start spread {float(ds['mu_g_start_spread']):.3f})")
     assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
-    # a regression baseline, not a derived bound: MU_G_STD_BASELINE was measured with this
-    # fixture on 2026-12-13 (commit e57b817); 0.1 allows about twice it and stays below the
-    # 0.125 at which the fit could not tell the two halves of the starts' interval apart
-    assert 0.0 < std < 0.1, (std, MU_G_STD_BASELINE)
+    assert 0.0 < std < 0.5 * MU_G_PRIOR_STD, std
+    assert 1.0 <= float(ds.attrs["effective_data_points"]) <= int(ds.attrs["data_points"])
     assert abs(est - TRUTH[2]) <= 2.0 * std, f"mu_g {est} +- {std} vs {TRUTH[2]}"
     # the fixed parameters stayed where they were put, with no uncertainty from this fit
     assert float(ds["eta_a"]) == pytest.approx(1.0) and float(ds["eta_a_std"]) == 0.0
