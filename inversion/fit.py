@@ -192,6 +192,13 @@ def fit_protocol(spec: FitSpec, transient: float):
                     t_max=transient, fixed=True, min_frames=n_av)
 
 
+def simulated_profile(p) -> SimulatedProfile:
+    """The misfit's view of a recording's profiles ``p`` (height, velocity, velocity_std [M],
+    flow_height [])."""
+    return SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
+                            jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
+
+
 class Evaluator:
     """Misfit of batches of members [B, 3] (in u) on one packing, warm-started slot by slot."""
 
@@ -256,11 +263,8 @@ class Evaluator:
             if err[m] or r.profiles is None:
                 profiles.append(None)
                 continue
-            p = r.profiles
-            sim = SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
-                                   jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
-            losses[m] = float(self.misfit(sim))
-            profiles.append(p)
+            losses[m] = float(self.misfit(simulated_profile(r.profiles)))
+            profiles.append(r.profiles)
         return losses, profiles, st, err
 
 
@@ -635,12 +639,8 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     # misfit of K bins (neighbours correlated) carries K_eff << K (docs/INVERSION.md)
     k_eff, rho = float(ev.n_data), math.nan
     if profiles[0] is not None:
-        p0 = profiles[0]
-        terms = misfit_terms(SimulatedProfile(jnp.asarray(p0.height), jnp.asarray(p0.velocity),
-                                              jnp.asarray(p0.velocity_std),
-                                              jnp.asarray(p0.flow_height)),
-                             ev.profile, height_mode=spec.height_mode,
-                             floor_m_s=spec.floor_m_s)
+        terms = misfit_terms(simulated_profile(profiles[0]), ev.profile,
+                             height_mode=spec.height_mode, floor_m_s=spec.floor_m_s)
         k_eff, rho = effective_points(np.asarray(terms.residual) / np.asarray(terms.sigma))
     w_f, v_f = np.linalg.eigh(0.5 * k_eff * h_free)
     constrained = claimed_modes(w_f, float(losses[0]))
