@@ -32,6 +32,7 @@ from inversion.directions import constrained_directions
 from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.misfit import SimulatedProfile, dense_layer, make_misfit, misfit_terms
 from inversion.profiles import VelocityProfile
+from inversion.slices import slice_members, sliced_eigenvalues
 from inversion.uncertainty import (
     ETA_BOUNDS,
     PARTIAL_DOC,
@@ -108,11 +109,18 @@ class FitSpec:
     ad_window: float = 0.032  # s, tau of the AD windows (restarted tangents)
     ad_windows: int = 4  # AD windows per member and iteration
     ad_snapshots: int = 4  # frames coarse-grained per AD window
+    scan: tuple = ()  # points scored first; the best len(starts) replace the starts' values
+    # (scan.py; the file's attribute scan_starts holds the chosen ones)
+    direction_slices: bool = True  # check each claimed direction's width (slices.py)
 
     def __post_init__(self):
         starts = tuple(tuple(float(v) for v in s) for s in self.starts)
         if not starts:
             raise ValueError("fit: at least one start is needed")
+        scan = tuple(tuple(float(v) for v in s) for s in self.scan)
+        if scan and len(scan) < len(starts):
+            raise ValueError(f"fit: a scan of {len(scan)} points cannot choose {len(starts)} "
+                             "starts; scan at least as many points as there are starts")
         lo, hi = (float(v) for v in self.mu_bounds)
         if not 0.0 <= lo < hi <= 1.0:
             raise ValueError(f"fit: mu_bounds must satisfy 0 <= lo < hi <= 1, got {self.mu_bounds}")
@@ -120,17 +128,18 @@ class FitSpec:
         if not (0.0 < e_lo < e_hi < math.inf):
             raise ValueError(f"fit: eta_bounds must satisfy 0 < lo < hi < inf, got "
                              f"{self.eta_bounds}")
-        for s in starts:
+        for k, s in enumerate(starts + scan):
+            what = "start" if k < len(starts) else "scan point"
             if len(s) != 3:
-                raise ValueError(f"fit: a start is (eta_a, eta_f, mu_g), got {s}")
+                raise ValueError(f"fit: a {what} is (eta_a, eta_f, mu_g), got {s}")
             a, f, g = s
             if not (a > 0 and f > 0 and math.isfinite(a) and math.isfinite(f)):
                 raise ValueError(f"fit: eta_a and eta_f must be in (0, inf), got {s}")
             if not (e_lo <= a <= e_hi and e_lo <= f <= e_hi):
-                raise ValueError(f"fit: start eta_a, eta_f {a}, {f} must lie inside eta_bounds "
+                raise ValueError(f"fit: {what} eta_a, eta_f {a}, {f} must lie inside eta_bounds "
                                  f"({e_lo}, {e_hi})")
             if not lo < g < hi:
-                raise ValueError(f"fit: start mu_g {g} must lie strictly inside mu_bounds "
+                raise ValueError(f"fit: {what} mu_g {g} must lie strictly inside mu_bounds "
                                  f"({lo}, {hi})")
         for name in ("smoothing", "learning_rate", "clip", "relax", "average", "record_interval",
                      "curvature_step"):
@@ -156,6 +165,7 @@ class FitSpec:
                              f"{self.free!r}")
         object.__setattr__(self, "free", tuple(p for p in PARAMETERS if p in free))
         object.__setattr__(self, "starts", starts)
+        object.__setattr__(self, "scan", scan)
         object.__setattr__(self, "mu_bounds", (lo, hi))
         object.__setattr__(self, "eta_bounds", (e_lo, e_hi))
 
@@ -417,7 +427,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 # optax state); the rest is the curvature batch's, rewritten by _finish
                 keep = set(_empty(spec, base, profile, 1).data_vars)
                 ds = ds.drop_vars([k for k in ds.data_vars if k not in keep
-                                   and not k.startswith("opt_state_")]
+                                   and not k.startswith(("opt_state_", "scan_"))]
                                   + [c for c in ("parameter_", "mode", "fit_height")
                                      if c in ds.coords])
                 ds.attrs["history"] += (
@@ -435,6 +445,11 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3)) * spec.mask  # fixed: no noise
     done = ds["converged"].values.max(0).astype(bool) if first else np.zeros(n_s, bool)
     states = None
+    if spec.scan and not first:  # the starts are the scan's best points
+        ds, chosen, states = _scan(ds, ev, spec, initial, log)
+        u = jnp.asarray(chosen)
+        if out is not None:
+            write_dataset(ds, out)
     wall0 = _time.perf_counter()
     ds.attrs["status"] = "running"
     try:
@@ -533,6 +548,47 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     return ds
 
 
+def _scan(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, initial, log):
+    """(ds with the scan's variables, the starts [S, 3] in u, batched States for iteration 1 or
+    None): the scan's points scored as one batch from ``initial`` after ``spec.spinup`` s, the
+    best ``len(spec.starts)`` chosen. A file that holds the scan is not scanned again (its
+    flows are gone, so iteration 1 spins up anew). With ``spec.warm_start`` each start's
+    members continue its scan point's flow."""
+    from inversion.scan import best_points
+
+    n_s, per = len(spec.starts), 2 * int(spec.pairs)
+    if "scan_loss" in ds:
+        chosen = np.asarray(json.loads(ds.attrs["scan_starts"]), float)
+        log(f"scan: the starts chosen by {ds.attrs.get('scan_points', '?')} points' scan in the "
+            "file")
+        return ds, chosen, None
+    pts = np.array(spec.scan, float)
+    u_scan = to_unconstrained(pts, spec.mu_bounds)
+    t0 = _time.perf_counter()
+    st = None if initial is None else ev.warm_states(initial, pts.shape[0])
+    losses, _, new_states, err = ev(u_scan, st, spec.spinup)
+    best = best_points(losses, n_s)
+    chosen = u_scan[best]
+    ds = ds.assign({
+        "scan_theta": (("scan_point", "parameter"), pts, {"long_name": "parameters of each "
+                                                                        "scan point"}),
+        "scan_loss": (("scan_point",), losses, {"long_name": "chi2 of each scan point after "
+                                                             "the spin-up (NaN: it failed)"}),
+    })
+    ds.attrs.update(scan_starts=json.dumps(chosen.tolist()), scan_points=int(pts.shape[0]),
+                    scan_chosen=",".join(str(int(k)) for k in best),
+                    scan_wall_time_s=_time.perf_counter() - t0)
+    log(f"scan ({_time.perf_counter() - t0:.0f} s): " + "; ".join(
+        f"({a:.3g}, {f:.3g}, {g:.3g}) chi2 {loss:.3g}" for (a, f, g), loss in
+        zip(pts, losses, strict=True)) + " -> starts " + ", ".join(
+        "(" + ", ".join(f"{v:.3g}" for v in pts[k]) + ")" for k in best))
+    states = None
+    if spec.warm_start and not np.asarray(err)[best].any():
+        idx = np.repeat(best, per)
+        states = jax.tree_util.tree_map(lambda x: x[idx], new_states)
+    return ds, chosen, states
+
+
 def ad_gradient(ev: Evaluator, members, states, err, n_starts: int):
     """The AD estimate per start ([S, 3] gradient and standard error): the windowed tangents
     (:class:`inversion.ad_gradient.WindowedTangents`) of every member that did not fail, at its
@@ -599,15 +655,17 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     # best in the last iteration. One common state (not each slot's own) keeps the batch's
     # differences due to the parameters, and a slot whose flow stopped or failed is not
     # carried on (a stopped cohesive plug stays stopped: that was chi2's floor in a tail fit)
-    st = None
-    if states is not None:
-        per = 2 * spec.pairs
-        donor = curvature_donor(ds["sample_loss"].values[n - 1], s_best, per)
-        st = jax.tree_util.tree_map(lambda x: x[np.full(members.shape[0], donor)], states)
-        losses, profiles, _, err = ev(members, st, spec.relax)
-    else:
-        st = None if initial is None else ev.warm_states(initial, members.shape[0])
-        losses, profiles, _, err = ev(members, st, spec.spinup)
+    donor = None if states is None else curvature_donor(ds["sample_loss"].values[n - 1],
+                                                        s_best, 2 * spec.pairs)
+
+    def evaluate(m):
+        if donor is not None:
+            st = jax.tree_util.tree_map(lambda x: x[np.full(m.shape[0], donor)], states)
+            return ev(m, st, spec.relax)
+        st = None if initial is None else ev.warm_states(initial, m.shape[0])
+        return ev(m, st, spec.spinup)
+
+    losses, profiles, _, err = evaluate(members)
     # the quadratic is fitted to the curvature batch and to every member the optimiser ran
     # within radius R of u* (R = 2 max(h, s), free coordinates): the misfit is noisy, and
     # the many samples along the path fix its bowl much better than 2C+1 local ones
@@ -644,6 +702,26 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         k_eff, rho = effective_points(np.asarray(terms.residual) / np.asarray(terms.sigma))
     w_f, v_f = np.linalg.eigh(0.5 * k_eff * h_free)
     constrained = claimed_modes(w_f, float(losses[0]))
+    sliced = {}
+    if spec.direction_slices and constrained.any():
+        # the misfit along each claimed direction: a bowl narrower than the misfit is widened
+        v_u = np.zeros((3, fr.size))
+        v_u[fr] = v_f
+        s_members, s_mode, s_delta = slice_members(u_best, v_u, np.where(constrained, w_f,
+                                                                         np.nan),
+                                                   eta_bounds=spec.eta_bounds)
+        s_loss = evaluate(s_members)[0]
+        w_sliced, s_width, s_ends = sliced_eigenvalues(np.where(constrained, w_f, np.nan),
+                                                       s_mode, s_delta,
+                                                       k_eff * (s_loss - s_loss[0]))
+        log("direction slices: " + "; ".join(
+            f"mode {k}: Fisher std {1 / math.sqrt(w_f[k]):.2g}, slice std {s_width[k]:.2g} "
+            f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g})"
+            for k in np.flatnonzero(constrained)))
+        sliced = {"unsliced": np.where(constrained, w_f, np.nan), "mode": s_mode,
+                  "delta": s_delta, "loss": s_loss, "width": s_width, "ends": s_ends}
+        w_f = np.where(constrained, w_sliced, w_f)
+        constrained = claimed_modes(w_f, float(losses[0]))
     matches = misfit_warning(float(losses[0])) is None
     with np.errstate(divide="ignore"):
         inv_w = np.where(constrained, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
@@ -664,9 +742,11 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     ds = ds.assign({
         "hessian": (("parameter", "parameter_"), h,
                     {"long_name": "Hessian of chi2 in u (quadratic fit of the curvature batch)"}),
-        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K'/2 H over the free "
-                                                          "parameters (NaN: unused mode); <= 0: "
-                                                          "unconstrained direction"}),
+        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K_eff/2 H over the "
+                                                          "free parameters, each claimed one at "
+                                                          "most 1 / slice_std^2 (NaN: unused "
+                                                          "mode); <= 0: unconstrained "
+                                                          "direction"}),
         "fisher_eigenvectors": (("parameter", "mode"), v, {"long_name": "eigenvectors (columns) "
                                                                         "in u"}),
         "curvature_loss": (("curvature_member",), losses_all,
@@ -678,6 +758,31 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
             "long_name": "covariance in u of the fitted quadratic's minimum (the regression's "
                          "placement; inf where the bowl is not positive definite)"}),
     })
+    if sliced:
+        pad = np.full(3, np.nan)
+        pad[: fr.size] = sliced["unsliced"]
+        width = np.full(3, np.nan)
+        width[: fr.size] = sliced["width"]
+        ends = np.full((3, 2), np.nan)
+        ends[: fr.size] = sliced["ends"]
+        ds = ds.assign({
+            "slice_end": (("mode", "side"), ends, {
+                "long_name": "distance in u from u* along the mode's eigenvector (side 0: -, "
+                             "1: +) where the slice's -2 ln L first rises by 4 (inf: it does "
+                             "not; NaN: not sliced)"}),
+            "fisher_eigenvalues_unsliced": (("mode",), pad, {
+                "long_name": "eigenvalues of K'/2 H before the direction slices (NaN: not "
+                             "claimed)"}),
+            "slice_std": (("mode",), width, {
+                "long_name": "std of each claimed direction read off its slice (the larger "
+                             "side's likelihood-ratio 2-sigma end / 2; inf: no rise)"}),
+            "slice_mode": (("slice_member",), sliced["mode"], {
+                "long_name": "the mode each slice member lies along (-1: u*)"}),
+            "slice_offset": (("slice_member",), sliced["delta"], {
+                "long_name": "offset along the mode's eigenvector in u"}),
+            "slice_loss": (("slice_member",), sliced["loss"], {"long_name": "chi2 of each slice "
+                                                                            "member"}),
+        })
     ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
     for k, name in enumerate(PARAMETERS):
         ds[name] = ((), float(theta_best[k]), {"long_name": f"best {name}"})

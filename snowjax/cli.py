@@ -429,6 +429,16 @@ def fit(
     ad_window: float = typer.Option(None, "--ad-window", help="AD window tau [s] (default "
                                     "0.032 s)"),
     ad_windows: int = typer.Option(None, "--ad-windows", help="AD windows per member (>= 2)"),
+    scan: str = typer.Option(None, "--scan", help="score these points first and start from "
+                             "the best ones (as many as there are starts): 'corners' (eta_a, "
+                             "eta_f in {0.3, 3}, mu_g in {0.35, 0.55}) or "
+                             "'eta_a,eta_f,mu_g;...'"),
+    scan_keep: int = typer.Option(None, "--scan-keep", help="how many of the scan's best "
+                                  "points start the fit (default: the protocol's number of "
+                                  "starts, 3 full, 2 quick)"),
+    direction_slices: bool = typer.Option(True, "--direction-slices/--no-direction-slices",
+                                          help="check each claimed direction's width on a "
+                                          "slice of the misfit (docs/INVERSION.md)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Fit (eta_a, eta_f, mu_g) to a velocity profile; writes the iterates, the best values with
@@ -445,7 +455,22 @@ def fit(
         prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
         base, spec = fit_settings(quick)
         base = dataclasses.replace(base, seed=seed)
-        changes = {"height_mode": height_mode, "gradient": gradient}
+        changes = {"height_mode": height_mode, "gradient": gradient,
+                   "direction_slices": direction_slices}
+        if scan is None and scan_keep is not None:
+            _fail("--scan-keep needs --scan")
+        if scan is not None:
+            from inversion.scan import scan_design
+
+            if starts is not None:
+                _fail("--starts and --scan both choose the starts: give one (--scan-keep N "
+                      "sets how many of the scan's points start the fit)")
+            points = scan_design(scan)
+            keep = len(spec.starts) if scan_keep is None else scan_keep
+            if not 1 <= keep <= len(points):
+                _fail(f"--scan-keep must be in 1..{len(points)} (the scan's points), got {keep}")
+            # the starts' values are the scan's to choose; until it has, its first points
+            changes.update(scan=points, starts=points[:keep])
         if starts is not None:
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
         for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
@@ -457,6 +482,8 @@ def fit(
             _fail(f"--height-mode must be 'absolute' or 'normalised', got {height_mode!r}")
         typer.echo(f"fit: profile {prof.name or profile} ({prof.method}); {len(spec.starts)} "
                    f"starts x {2 * spec.pairs} members per iteration, {spec.gradient} gradient"
+                   + (f"; the starts: the best of {len(spec.scan)} scan points" if spec.scan
+                      else "")
                    + (" [quick: a 0.96 m long column]" if quick else ""))
         initial, source = None, ""
         if warm_from is None and quick:

@@ -385,6 +385,17 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
         assert d.std >= 1.0 / math.sqrt(w[m]) * (1 - 1e-9)  # the spreads only add
         assert d.covers(u_truth), d.words()
     assert ds.attrs["constrained_directions"] == "; ".join(d.words() for d in directions)
+    # every direction the bowl claimed was sliced, and a slice only widens: its eigenvalue is
+    # at most the bowl's and at most 1 / slice_std^2
+    bowl = ds["fisher_eigenvalues_unsliced"].values
+    sliced = np.flatnonzero(np.isfinite(bowl))
+    assert sliced.size >= 1
+    modes = ds["slice_mode"].values
+    for m in sliced:
+        assert np.count_nonzero(modes == m) == 6  # -+ 1, 2, 4 Fisher stds
+        assert w[m] <= bowl[m] * (1 + 1e-12)
+        assert w[m] <= 1.0 / float(ds["slice_std"].values[m]) ** 2 * (1 + 1e-9)
+    assert modes[0] == -1 and ds["slice_offset"].values[0] == 0.0
     # every start improved on where it began (its best iterate; the last one need not be:
     # the misfit of a chaotic flow is noisy, and start 0's last step went from 0.54 to 14)
     n = int(ds.attrs["completed_iterations"])
@@ -489,6 +500,42 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     assert np.isfinite(float(done["fit_loss"]))
 
 
+def test_a_scan_chooses_the_starts_and_a_resumed_fit_does_not_scan_again(twin, tmp_path):
+    """``FitSpec.scan``: the points are scored as one batch after the spin-up, the two with the
+    lowest chi2 become the two starts (iteration 1 runs at them exactly), and the file keeps
+    the scan. mu_g 0.06, where the base slips and the column runs away from the synthetic
+    profile (truth 0.25), scores worst and is dropped; at this CI size mu_g 0.25 and 0.7 are
+    within the misfit's noise of each other (2026-12-22: chi2 1.28 and 0.49; the mu_g twin's
+    slice below). A fit resumed from a file that holds the scan takes its starts from it."""
+    from snowjax.io import read_dataset, write_dataset
+
+    _, profile, spec, base, column, _ = twin
+    points = ((1.0, 1.0, 0.7), (1.0, 1.0, 0.25), (1.0, 1.0, 0.06))
+    spec1 = dataclasses.replace(spec, free=("mu_g",), scan=points, max_iter=1, pairs=1,
+                                curvature_pairs=2)
+    said = []
+    ds = fit(profile, base, spec1, out=tmp_path / "scan.nc", column=column, log=said.append)
+    loss = ds["scan_loss"].values
+    assert np.all(np.isfinite(loss)) and np.argmax(loss) == 2, loss
+    chosen = [int(k) for k in ds.attrs["scan_chosen"].split(",")]
+    assert chosen == list(np.argsort(loss)[:2]) and 2 not in chosen
+    np.testing.assert_allclose(ds["u"].values[0], to_unconstrained(np.array(points)[chosen]),
+                               rtol=0, atol=1e-12)
+    assert any(m.startswith("scan (") and "-> starts" in m for m in said)
+    # cut after the scan, before iteration 1: the resumed fit reads its starts from the file
+    cut = read_dataset(tmp_path / "scan.nc")
+    cut = cut.drop_vars([k for k in cut.data_vars if "iteration" not in cut[k].dims
+                         and not k.startswith(("data_", "scan_"))])
+    cut["loss"].values[:] = np.nan
+    cut.attrs.update(status="interrupted", completed_iterations=0)
+    write_dataset(cut, tmp_path / "cut.nc")
+    said = []
+    again = fit(profile, base, spec1, out=tmp_path / "cut.nc", column=column, log=said.append)
+    assert said[0].startswith("scan: the starts chosen by 3 points' scan in the file")
+    np.testing.assert_array_equal(again["u"].values[0], ds["u"].values[0])
+    np.testing.assert_array_equal(again["scan_loss"].values, loss)
+
+
 MU_G_PRIOR_STD = 0.95 / math.sqrt(12.0)  # mu_g uniform on mu_bounds (0.05, 1): 0.274
 
 
@@ -501,22 +548,34 @@ def twin_mu(twin):
     return fit(profile, base, spec1, column=column), spec1
 
 
-def test_twin_experiment_with_known_cohesion_recovers_mu_g_with_a_finite_uncertainty(twin_mu):
-    """With eta_a and eta_f known, the same synthetic profile determines mu_g: the fit from two
-    starts on either side (0.4 and 0.15) recovers the true 0.25 within twice the uncertainty it
-    reports, and that uncertainty is finite and less than half the prior box's (the data hold
-    at least three times the prior's information). 2026-12-13: 0.251 +- 0.054 with a Fisher
-    information that counted every residual as independent; 2026-12-22, counting the
-    effective points of their correlation (inversion.uncertainty.effective_points): 0.334 +-
-    0.125 (curvature 0.125, start spread 0.038)."""
+def test_twin_experiment_with_known_cohesion_bounds_mu_g_from_below_and_covers_the_truth(
+        twin_mu):
+    """With eta_a and eta_f known, the same synthetic profile bounds mu_g from below: on the
+    slice along logit mu_g (inversion.slices), -2 ln L rises by 4 before mu_g falls to ~0.1
+    (the base slips and the column runs away from the data), so that end is finite and lies
+    below the true 0.25. Above the best point the slice is nearly flat: at this CI size (2.5 s
+    of non-steady flow) a base that no longer slips gives about the same profile whatever
+    mu_g is (2026-12-22: chi2 0.50 at the best mu_g 0.44, 0.74 at mu_g 0.99). The local bowl
+    claimed 0.334 +- 0.125 there, half the prior box's std; the slice widened it (mode 0's
+    Fisher std 1.3 in u, slice std 7.9), so the test no longer asks for a tight two-sided
+    std. Whatever the fit reports covers the truth at 2 of its stds."""
     ds, spec1 = twin_mu
     est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
     print(f"mu_g twin: {est:.3f} +- {std:.3f} (curvature {float(ds['mu_g_curvature_std']):.3f},"
-          f" start spread {float(ds['mu_g_start_spread']):.3f})")
-    assert ds.attrs["free_parameters"] == "mu_g" and int(ds.attrs["unconstrained_directions"]) == 0
-    assert 0.0 < std < 0.5 * MU_G_PRIOR_STD, std
+          f" start spread {float(ds['mu_g_start_spread']):.3f}); slice ends "
+          f"{ds['slice_end'].values[0]}")
+    assert ds.attrs["free_parameters"] == "mu_g" and ds.attrs["status"] == "complete"
     assert 1.0 <= float(ds.attrs["effective_data_points"]) <= int(ds.attrs["data_points"])
-    assert abs(est - TRUTH[2]) <= 2.0 * std, f"mu_g {est} +- {std} vs {TRUTH[2]}"
+    assert std > 0.0 and (math.isinf(std) or abs(est - TRUTH[2]) <= 2.0 * std), (est, std)
+    lo, hi = float(ds["mu_g_posterior_lo"]), float(ds["mu_g_posterior_hi"])
+    assert lo <= TRUTH[2] <= hi, (lo, hi)
+    # the slice's low-mu_g end: finite (the data exclude a slipping base), below the truth
+    c = float(ds["fisher_eigenvectors"].values[2, 0])
+    low_end = float(ds["slice_end"].values[0, 0 if c > 0 else 1])
+    u_mu = float(to_unconstrained(np.array([1.0, 1.0, est]), spec1.mu_bounds)[2])
+    mu_low = float(to_physical(np.array([0.0, 0.0, u_mu - low_end]), spec1.mu_bounds)[2])
+    print(f"mu_g twin: the data exclude mu_g below {mu_low:.3f} at 2 sigma (slice)")
+    assert math.isfinite(low_end) and spec1.mu_bounds[0] < mu_low < TRUTH[2], mu_low
     # the fixed parameters stayed where they were put, with no uncertainty from this fit
     assert float(ds["eta_a"]) == pytest.approx(1.0) and float(ds["eta_a_std"]) == 0.0
     # both starts moved toward the truth
@@ -544,6 +603,11 @@ def test_plot_command_draws_a_fit_file(twin, tmp_path):
     (["front", "--starts", "1,1,1.5"], "strictly inside mu_bounds"),
     (["front", "--warm-from", "no_such_state.nc"], "--warm-from: no such file"),
     (["front", "--warm-from", "{profile_nc}"], "holds no final particle state"),
+    (["front", "--scan", "corners", "--starts", "1,1,0.4"], "--starts and --scan both"),
+    (["front", "--scan-keep", "2"], "--scan-keep needs --scan"),
+    (["front", "--scan", "corners", "--scan-keep", "9"], "--scan-keep must be in 1..8"),
+    (["front", "--scan", "0.3,0.3"], "a point is 'eta_a,eta_f,mu_g'"),
+    (["front", "--scan", "1,1,0.4;1,1,0.5;1,1,1.4"], "scan point mu_g 1.4 must lie"),
 ])
 def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
     import xarray as xr

@@ -1,0 +1,123 @@
+"""The misfit sliced along each claimed direction: a check of the local bowl's width.
+
+The Fisher matrix comes from a quadratic fitted near the best point u*. Where the misfit is
+not quadratic (a flat valley with steep walls), the bowl can claim a direction far narrower
+than the misfit is. The slice measures it: chi2 at u* + delta c_k for each constrained
+eigen-direction c_k, delta in multiples of its Fisher std 1 / sqrt(w_k), and reads the
+likelihood-ratio interval off the rise R = K_eff (chi2(delta) - chi2(0)) (the rise of
+-2 ln L): each side's end is where R first reaches 4 (linear between the measured points;
+from the farthest point's rise, quadratically, where R stays below 4 within the slice). The
+slice's std is the larger side's end / 2. A direction's eigenvalue becomes min(w_k, 1 /
+std^2): the slice widens a claim, never narrows it, and a side with no rise above 0 makes the
+direction unconstrained (eigenvalue 0). ``docs/INVERSION.md``, 'Direction slices', says why.
+
+Example::
+
+    members, mode, delta = slice_members(u_best, v, w, eta_bounds=(0.01, 100.0))
+    w_new, width, ends = sliced_eigenvalues(w, mode, delta, k_eff * (chi2 - chi2[0]))
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["SLICE_OFFSETS", "slice_members", "sliced_eigenvalues", "side_end"]
+
+SLICE_OFFSETS = (1.0, 2.0, 4.0)
+"""|delta| of each side's members, in the direction's Fisher std."""
+
+LEVEL = 4.0
+"""The rise of -2 ln L at the 2-sigma end of a Gaussian likelihood's interval."""
+
+
+def slice_members(u_best, v, w, eta_bounds=None, offsets=SLICE_OFFSETS):
+    """(members [M, 3], mode [M], delta [M]): u* first (mode -1, delta 0), then u* + delta c_k
+    for each mode k with w_k > 0 and each delta in -+ offsets x 1 / sqrt(w_k), |delta| cut
+    where ln eta_a or ln eta_f would leave ``eta_bounds`` (the prior box; None: no cut).
+
+    ``u_best``: [3] u* (inside the box); ``v``: [3, m] eigenvectors (columns) in u; ``w``: [m]
+    eigenvalues (NaN or <= 0: not claimed, not sliced)."""
+    u_best = np.asarray(u_best, float)
+    v, w = np.asarray(v, float), np.asarray(w, float)
+    rows, mode, delta = [u_best], [-1], [0.0]
+    for k in range(w.size):
+        if not (np.isfinite(w[k]) and w[k] > 0):
+            continue
+        c = v[:, k] / np.linalg.norm(v[:, k])
+        s = 1.0 / math.sqrt(w[k])
+        for sign in (-1.0, 1.0):
+            reach = math.inf  # how far the box lets the slice go on this side
+            if eta_bounds is not None:
+                lo, hi = (math.log(b) for b in eta_bounds)
+                for j in (0, 1):
+                    if not lo <= u_best[j] <= hi:
+                        continue  # u* outside the box: no cut in this coordinate
+                    step = sign * c[j]
+                    if step > 1e-12:
+                        reach = min(reach, (hi - u_best[j]) / step)
+                    elif step < -1e-12:
+                        reach = min(reach, (lo - u_best[j]) / step)
+            for o in offsets:
+                t = min(o * s, max(reach, 0.0))
+                rows.append(u_best + sign * t * c)
+                mode.append(k)
+                delta.append(sign * t)
+    return np.array(rows), np.array(mode), np.array(delta)
+
+
+def side_end(delta, rise, level: float = LEVEL) -> float:
+    """Where a side's rise first reaches ``level``: |delta| [> 0] by linear interpolation from
+    (0, 0) through the measured (|delta|, rise) in order of |delta|; past the farthest point,
+    the quadratic through it (|delta| sqrt(level / rise)); inf where no point rises above 0.
+    Non-finite rises (failed members) are left out.
+
+    Example::
+
+        side_end([1.0, 2.0], [1.0, 4.0])   # 2.0: a quadratic bowl with std 1
+    """
+    d = np.abs(np.asarray(delta, float))
+    r = np.asarray(rise, float)
+    ok = np.isfinite(r)
+    d, r = d[ok], r[ok]
+    order = np.argsort(d)
+    d, r = d[order], r[order]
+    prev_d, prev_r = 0.0, 0.0
+    for dk, rk in zip(d, r, strict=True):
+        if rk >= level:
+            return float(prev_d + (dk - prev_d) * (level - prev_r) / (rk - prev_r))
+        prev_d, prev_r = float(dk), max(float(rk), 0.0)
+    if d.size == 0 or not r[-1] > 0:
+        return math.inf
+    return float(d[-1] * math.sqrt(level / r[-1]))
+
+
+def sliced_eigenvalues(w, mode, delta, rise):
+    """(w [m], width [m], ends [m, 2]): each sliced mode's eigenvalue min(w_k, 1 / std_k^2),
+    std_k the larger side's end / 2 (0 where it is inf: unconstrained); width = std_k and
+    ends = (the - side's end, the + side's end), each |delta| > 0 or inf (NaN: not sliced, or a
+    side the box cut to nothing). ``mode``, ``delta``, ``rise`` as :func:`slice_members` and
+    the measured rise of -2 ln L, K_eff (chi2 - chi2 at u*).
+
+    Example::
+
+        sliced_eigenvalues([4.0], [0, 0], [-1.0, 1.0], [0.25, 0.25])   # ([0.25], [2.0], ...)
+    """
+    w = np.asarray(w, float).copy()
+    mode, delta, rise = (np.asarray(a) for a in (mode, delta, rise))
+    width = np.full(w.size, np.nan)
+    ends = np.full((w.size, 2), np.nan)
+    for k in range(w.size):
+        on = mode == k
+        if not on.any():
+            continue
+        for j, sign in enumerate((-1.0, 1.0)):
+            side = on & (np.sign(delta) == sign)
+            if side.any():  # the box may cut one
+                ends[k, j] = side_end(delta[side], rise[side])
+        measured = ends[k][~np.isnan(ends[k])]
+        std = 0.5 * float(measured.max()) if measured.size else math.inf
+        width[k] = std
+        w[k] = 0.0 if not math.isfinite(std) else min(w[k], 1.0 / (std * std))
+    return w, width, ends
