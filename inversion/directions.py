@@ -26,7 +26,7 @@ import numpy as np
 
 from inversion.coordinates import to_unconstrained
 
-__all__ = ["Direction", "constrained_directions", "U_NAMES"]
+__all__ = ["Direction", "Bound", "constrained_directions", "slice_bounds", "U_NAMES"]
 
 U_NAMES = ("ln eta_a", "ln eta_f", "logit mu_g")
 """The coordinates of u (mu_g's logit is of (mu_g - lo) / (hi - lo) over the fit's
@@ -88,4 +88,58 @@ def constrained_directions(ds) -> list[Direction]:
         if last is not None and last.shape[0] > 1:
             std = max(std, float(np.std(last @ c, ddof=1)))
         out.append(Direction(c, float(c @ u_best), std))
+    return out
+
+
+class Bound(NamedTuple):
+    coefficients: np.ndarray  # [3] unit vector in u, its largest entry positive
+    lo: float  # c . u > lo at 2 sigma (-inf: no lower bound)
+    hi: float  # c . u < hi at 2 sigma (inf: no upper bound)
+
+    def words(self) -> str:
+        """The bound in words, e.g. "0.97 ln eta_f - 0.23 logit mu_g > -1.5"."""
+        terms = [(c, n) for c, n in zip(self.coefficients, U_NAMES, strict=True)
+                 if abs(c) >= 0.005]
+        text = " ".join(f"{'-' if c < 0 else '+'} {abs(c):.2f} {n}"
+                        for c, n in terms).removeprefix("+ ")
+        if math.isfinite(self.lo) and math.isfinite(self.hi):
+            return f"{self.lo:.2g} < {text} < {self.hi:.2g}"
+        return f"{text} > {self.lo:.2g}" if math.isfinite(self.lo) else f"{text} < {self.hi:.2g}"
+
+    def holds(self, u) -> bool:
+        """Whether ``u`` (a point in u) satisfies the bound."""
+        x = float(self.coefficients @ np.asarray(u, float))
+        return bool(self.lo <= x <= self.hi)
+
+
+def slice_bounds(ds) -> list[Bound]:
+    """What the direction slices (``inversion.slices``) bound where they claim no std: each
+    sliced mode that ends unconstrained (eigenvalue <= 0: the slice found no rise, or a width
+    beyond the prior box's) and has a finite 2-sigma end on a side, as the likelihood-ratio
+    bound c . u > lo and/or c . u < hi (none where the best point misses the data, or the file
+    has no slices).
+
+    Example::
+
+        for b in slice_bounds(xr.open_dataset("fit.nc")):
+            print(b.words())   # "0.21 ln eta_a + 0.17 ln eta_f + 0.96 logit mu_g > -2.1"
+    """
+    if "slice_end" not in ds or not int(ds.attrs.get("misfit_matches_data", 1)):
+        return []
+    mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
+    w = np.asarray(ds["fisher_eigenvalues"].values, float)
+    v = np.asarray(ds["fisher_eigenvectors"].values, float)
+    ends = np.asarray(ds["slice_end"].values, float)
+    theta = np.array([float(ds[n]) for n in ("eta_a", "eta_f", "mu_g")])
+    u_best = to_unconstrained(theta, mu_bounds)
+    out = []
+    for k in range(w.size):
+        if not np.isfinite(ends[k]).any() or (np.isfinite(w[k]) and w[k] > 0):
+            continue
+        c = v[:, k] / np.linalg.norm(v[:, k])  # the slice's own orientation
+        minus, plus = (e if np.isfinite(e) else math.inf for e in ends[k])  # NaN: not sliced
+        lo, hi = float(c @ u_best) - minus, float(c @ u_best) + plus
+        if c[np.argmax(np.abs(c))] < 0:  # the reported orientation: largest entry positive
+            c, lo, hi = -c, -hi, -lo
+        out.append(Bound(c, lo, hi))
     return out

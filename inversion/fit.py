@@ -28,11 +28,17 @@ import optax
 import xarray as xr
 
 from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
-from inversion.directions import constrained_directions
+from inversion.directions import constrained_directions, slice_bounds
 from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.misfit import SimulatedProfile, dense_layer, make_misfit, misfit_terms
 from inversion.profiles import VelocityProfile
-from inversion.slices import slice_members, sliced_eigenvalues
+from inversion.slices import (
+    FAR_OFFSETS,
+    open_sides,
+    side_ends,
+    slice_members,
+    sliced_eigenvalues,
+)
 from inversion.uncertainty import (
     ETA_BOUNDS,
     PARTIAL_DOC,
@@ -40,6 +46,7 @@ from inversion.uncertainty import (
     location_covariance,
     partial_uncertainties,
     physical_std,
+    prior_variance,
 )
 from snowjax.plot import plot_fit
 
@@ -707,20 +714,40 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         # the misfit along each claimed direction: a bowl narrower than the misfit is widened
         v_u = np.zeros((3, fr.size))
         v_u[fr] = v_f
-        s_members, s_mode, s_delta = slice_members(u_best, v_u, np.where(constrained, w_f,
-                                                                         np.nan),
+        w_claim = np.where(constrained, w_f, np.nan)
+        s_members, s_mode, s_delta = slice_members(u_best, v_u, w_claim,
                                                    eta_bounds=spec.eta_bounds)
         s_loss = evaluate(s_members)[0]
-        w_sliced, s_width, s_ends = sliced_eigenvalues(np.where(constrained, w_f, np.nan),
-                                                       s_mode, s_delta,
-                                                       k_eff * (s_loss - s_loss[0]))
-        log("direction slices: " + "; ".join(
+        s_rise = k_eff * (s_loss - s_loss[0])  # each batch's rise from its own u*
+        if far := open_sides(s_mode, s_delta, s_rise):  # measured further out, not extrapolated
+            f_members, f_mode, f_delta = slice_members(u_best, v_u, w_claim,
+                                                       eta_bounds=spec.eta_bounds,
+                                                       offsets=FAR_OFFSETS, sides=far)
+            f_loss = evaluate(f_members)[0]
+            s_mode, s_delta = np.concatenate([s_mode, f_mode]), np.concatenate([s_delta, f_delta])
+            s_loss = np.concatenate([s_loss, f_loss])
+            s_rise = np.concatenate([s_rise, k_eff * (f_loss - f_loss[0])])
+        w_sliced, s_width, s_ends = sliced_eigenvalues(w_claim, s_mode, s_delta, s_rise)
+        s_ends1 = side_ends(s_mode, s_delta, s_rise, w_claim.size, level=1.0)  # 68 %
+        log(f"direction slices ({s_loss.size} members, {len(far)} side(s) also at "
+            f"{', '.join(f'{o:g}' for o in FAR_OFFSETS)} Fisher stds): " + "; ".join(
             f"mode {k}: Fisher std {1 / math.sqrt(w_f[k]):.2g}, slice std {s_width[k]:.2g} "
-            f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g})"
+            f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g}, 1-sigma ends "
+            f"-{s_ends1[k, 0]:.2g} / +{s_ends1[k, 1]:.2g})"
             for k in np.flatnonzero(constrained)))
         sliced = {"unsliced": np.where(constrained, w_f, np.nan), "mode": s_mode,
-                  "delta": s_delta, "loss": s_loss, "width": s_width, "ends": s_ends}
+                  "delta": s_delta, "loss": s_loss, "rise": s_rise, "width": s_width,
+                  "ends": s_ends, "ends1": s_ends1}
         w_f = np.where(constrained, w_sliced, w_f)
+        constrained = claimed_modes(w_f, float(losses[0]))
+    # a claim must beat the prior box: a direction whose data std exceeds the box's std along it
+    # says nothing the box does not (eigenvalue 0: unconstrained)
+    prior_var = prior_variance(spec.mu_bounds, spec.eta_bounds)[fr]
+    weak = constrained & (w_f * np.einsum("ik,i,ik->k", v_f, prior_var, v_f) <= 1.0)
+    if weak.any():
+        log(f"{int(weak.sum())} direction(s) less constrained by the data than by the prior box:"
+            " reported unconstrained")
+        w_f = np.where(weak, 0.0, w_f)
         constrained = claimed_modes(w_f, float(losses[0]))
     matches = misfit_warning(float(losses[0])) is None
     with np.errstate(divide="ignore"):
@@ -765,7 +792,12 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
         width[: fr.size] = sliced["width"]
         ends = np.full((3, 2), np.nan)
         ends[: fr.size] = sliced["ends"]
+        ends1 = np.full((3, 2), np.nan)
+        ends1[: fr.size] = sliced["ends1"]
         ds = ds.assign({
+            "slice_end_1sigma": (("mode", "side"), ends1, {
+                "long_name": "as slice_end, where -2 ln L first rises by 1 (the 68 % "
+                             "likelihood-ratio end)"}),
             "slice_end": (("mode", "side"), ends, {
                 "long_name": "distance in u from u* along the mode's eigenvector (side 0: -, "
                              "1: +) where the slice's -2 ln L first rises by 4 (inf: it does "
@@ -777,11 +809,14 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
                 "long_name": "std of each claimed direction read off its slice (the larger "
                              "side's likelihood-ratio 2-sigma end / 2; inf: no rise)"}),
             "slice_mode": (("slice_member",), sliced["mode"], {
-                "long_name": "the mode each slice member lies along (-1: u*)"}),
+                "long_name": "the mode each slice member lies along (-1: u*, the reference of "
+                             "the members after it in its batch)"}),
             "slice_offset": (("slice_member",), sliced["delta"], {
                 "long_name": "offset along the mode's eigenvector in u"}),
             "slice_loss": (("slice_member",), sliced["loss"], {"long_name": "chi2 of each slice "
                                                                             "member"}),
+            "slice_rise": (("slice_member",), sliced["rise"], {
+                "long_name": "rise of -2 ln L, K_eff (chi2 - chi2 at u* of the same batch)"}),
         })
     ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
     for k, name in enumerate(PARAMETERS):
@@ -830,6 +865,10 @@ def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
     fixed = "; ".join(d.words() for d in constrained_directions(ds))
     ds.attrs["constrained_directions"] = fixed
     log(f"what the data fix (u = ln eta_a, ln eta_f, logit mu_g): {fixed or 'nothing'}")
+    bounds = "; ".join(b.words() for b in slice_bounds(ds))
+    ds.attrs["slice_bounds"] = bounds
+    if bounds:
+        log(f"what the slices bound, at 2 sigma (likelihood ratio along a direction): {bounds}")
     if not np.all(constrained):
         log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
             ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g} "

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .analysis import V_STOPPED
+
 __all__ = ["READINGS", "LOOP_READINGS", "TOLERANCE", "parse_settings", "score_row",
            "score_readings", "verdicts"]
 
@@ -36,11 +38,15 @@ READINGS: dict[str, tuple[str, ...]] = {
     "d": ("params.stiffness_ratio=2",),
     "e": ("time_step=pfc-auto",),
     "f": ("bonded_dashpot=linear+bond",),
+    "c025": ("bond_moment_factor=0.25",),
+    "c05d": ("bond_moment_factor=0.5", "params.stiffness_ratio=2"),
 }
 """Reading name -> ``--set`` arguments: (a) bonds never re-form in the step they broke, (a10)
-formation checked every 10 steps, (c0)/(c05) moment contribution factor 0 / 0.5, (d) ks/kn =
-0.5 (kn/ks = 2), (e) PFC's automatic time step, (f) the dashpot of bonded contacts from linear
-plus bond stiffness. Reading (b), the measured <sigma>, needs :mod:`snowjax.sigma_loop`."""
+formation checked every 10 steps, (c0)/(c05)/(c025) moment contribution factor 0 / 0.5 / 0.25,
+(d) ks/kn = 0.5 (kn/ks = 2), (e) PFC's automatic time step, (f) the dashpot of bonded contacts
+from linear plus bond stiffness; (c05d) the combination of (c05) and (d), the two single
+changes that slowed scenario 5. Reading (b), the measured <sigma>, needs
+:mod:`snowjax.sigma_loop`."""
 
 LOOP_READINGS: dict[str, str] = {
     "b": "<sigma> measured in the steady flow, F_a and sigma_b iterated to it "
@@ -95,7 +101,8 @@ def score_row(row: dict) -> dict:
     """Score one scenario row (a ``table.csv`` row as strings or numbers).
 
     Returns ``agrees`` (bool), ``shape_mismatch`` (bool), ``log_error`` (the mean of
-    |ln(snowjax / paper)| over the velocities the paper gives, nan if none) and, per velocity,
+    |ln(snowjax / paper)| over the velocities the paper gives, nan if none; inf where snowjax's
+    is below :data:`snowjax.analysis.V_STOPPED`, a stopped flow) and, per velocity,
     ``<q>_within_spread`` (|snowjax - paper| <= 2 seed spreads; False without a spread).
     """
     shape_mismatch = str(row.get("shape_match", "")) == "no"
@@ -104,7 +111,7 @@ def score_row(row: dict) -> dict:
         paper, ours = _num(row.get(f"{q}_paper")), _num(row.get(f"{q}_snowjax"))
         if not (math.isfinite(paper) and paper > 0):
             continue
-        if not (math.isfinite(ours) and ours > 0):
+        if not (math.isfinite(ours) and ours >= V_STOPPED):  # a stopped flow: not moving
             close = False
             errors.append(math.inf)
             within[f"{q}_within_spread"] = False
@@ -157,7 +164,8 @@ def score_readings(out: Path, readings) -> dict:
     """``out/readings.csv`` and ``out/readings.md`` from ``out/<reading>/table.csv``; returns
     {reading: {"agree": n, "shape_mismatches": n, "log_error": x, "scenarios": n,
     "not_moving": n}} for the readings that have a table; ``log_error`` averages the rows whose
-    velocities are positive, ``not_moving`` counts the others."""
+    velocities are at least :data:`snowjax.analysis.V_STOPPED` (a flow that moves), ``not_moving``
+    counts the others."""
     out = Path(out)
     rows, scores, tables = [], {}, {}
     for name in readings:

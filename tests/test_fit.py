@@ -373,7 +373,13 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
         lo, hi = float(ds[f"{name}_posterior_lo"]), float(ds[f"{name}_posterior_hi"])
         assert lo <= TRUTH[k] <= hi, f"{name}: truth {TRUTH[k]} outside {lo:.3g} .. {hi:.3g}"
     constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
-    assert constrained.size >= 1  # something is claimed
+    # something finite is said about a direction: a claim with a std, or where the direction
+    # slices widened a claim beyond the prior box's width, a likelihood-ratio bound (which
+    # realization of this chaotic flow the platform gives decides which: 2026-12-22, a claim
+    # with std 1.4 in a single process, none under pytest-xdist)
+    from inversion.directions import slice_bounds
+
+    assert constrained.size + len(slice_bounds(ds)) >= 1
     # what the fit reports as fixed (data, placement and start spread) covers the truth at 2
     # of its stds. The Fisher std alone, 1 / sqrt(w), is not a claim: the misfit of a chaotic
     # flow is noisy (docs/INVERSION.md), and on 2026-12-21's CPU the truth lay 4.3 of them
@@ -389,13 +395,27 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     # at most the bowl's and at most 1 / slice_std^2
     bowl = ds["fisher_eigenvalues_unsliced"].values
     sliced = np.flatnonzero(np.isfinite(bowl))
-    assert sliced.size >= 1
+    assert sliced.size >= 1  # the bowl claimed something, and the slice checked it
     modes = ds["slice_mode"].values
     for m in sliced:
-        assert np.count_nonzero(modes == m) == 6  # -+ 1, 2, 4 Fisher stds
+        # -+ 1, 2, 4 Fisher stds, and 8 and 16 on a side that did not rise by 4 (the box may
+        # cut a side short)
+        assert 2 <= np.count_nonzero(modes == m) <= 10
         assert w[m] <= bowl[m] * (1 + 1e-12)
         assert w[m] <= 1.0 / float(ds["slice_std"].values[m]) ** 2 * (1 + 1e-9)
     assert modes[0] == -1 and ds["slice_offset"].values[0] == 0.0
+    # what the slices bound where they claim no std holds the truth too
+    for b in slice_bounds(ds):
+        print(f"twin slice bound: {b.words()} (truth {b.coefficients @ u_truth:.3g})")
+        assert b.holds(u_truth), b.words()
+    assert ds.attrs["slice_bounds"] == "; ".join(b.words() for b in slice_bounds(ds))
+    # and every claim beats the prior box: its std is below the box's std along it
+    from inversion.uncertainty import prior_variance
+
+    box = prior_variance(bounds, tuple(json.loads(ds.attrs["snowjax_fit"])["eta_bounds"]))
+    for m in constrained:
+        c = ds["fisher_eigenvectors"].values[:, m]
+        assert w[m] * float(c @ (box * c)) > 1.0
     # every start improved on where it began (its best iterate; the last one need not be:
     # the misfit of a chaotic flow is noisy, and start 0's last step went from 0.54 to 14)
     n = int(ds.attrs["completed_iterations"])

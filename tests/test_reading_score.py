@@ -54,6 +54,15 @@ def test_within_spread_means_within_two_seed_standard_deviations():
     assert not score_row(_row(9.0, 33.0, spread=(0.99, 1.0)))["slip_velocity_within_spread"]
 
 
+def test_a_stopped_flow_is_not_moving_whatever_its_round_off_velocity():
+    """A seed mean of 5e-6 m/s (a stopped column's jitter) is a stopped flow, as the shape
+    classifier says below V_STOPPED: it scores inf (left out of the mean as not moving), not a
+    finite |ln(5e-6 / 6)| = 14 that would swamp the mean (reading c025, 2026-12-22)."""
+    s = score_row(_row(5e-6, 8e-6, paper=(6.0, 12.5)))
+    assert s["log_error"] == math.inf and not s["agrees"]
+    assert score_row(_row(0.2, 0.5, paper=(6.0, 12.5)))["log_error"] < math.inf
+
+
 @pytest.mark.parametrize("name", sorted(READINGS))
 def test_every_named_reading_is_a_valid_setting(name):
     cfg, par = parse_settings(list(READINGS[name]))

@@ -7,7 +7,15 @@ import pytest
 
 from inversion.fit import FitSpec
 from inversion.scan import CORNERS, best_points, scan_design
-from inversion.slices import SLICE_OFFSETS, side_end, slice_members, sliced_eigenvalues
+from inversion.slices import (
+    FAR_OFFSETS,
+    SLICE_OFFSETS,
+    open_sides,
+    side_end,
+    side_ends,
+    slice_members,
+    sliced_eigenvalues,
+)
 
 
 def _slice(w, rise_of, v=None, u=(0.0, 0.0, 0.0), eta_bounds=None):
@@ -28,6 +36,11 @@ def test_a_gaussian_likelihood_keeps_its_fisher_width():
     np.testing.assert_allclose(w_new, w, rtol=1e-12)
     np.testing.assert_allclose(width, 1.0 / np.sqrt(w), rtol=1e-12)
     np.testing.assert_allclose(ends, 2.0 / np.sqrt(w)[:, None] * np.ones((1, 2)), rtol=1e-12)
+    # and the 68 % ends (-2 ln L up by 1) at one std, between the points at 1 and 2 stds' offsets
+    members, mode, delta, *_ = _slice(w, lambda m, d: w[m] * d * d)
+    rise = np.array([0.0 if m < 0 else w[m] * d * d for m, d in zip(mode, delta, strict=True)])
+    np.testing.assert_allclose(side_ends(mode, delta, rise, 3, level=1.0),
+                               1.0 / np.sqrt(w)[:, None] * np.ones((1, 2)), rtol=1e-12)
 
 
 def test_a_flat_valley_with_steep_walls_is_widened_to_its_likelihood_ratio_interval():
@@ -76,13 +89,36 @@ def test_slice_members_lie_along_each_claimed_mode_in_fisher_stds_inside_the_box
     w = np.array([0.25, np.nan])  # mode 0: std 2; mode 1 not claimed
     members, mode, delta = slice_members(u, v, w, eta_bounds=(0.01, 100.0))
     assert mode[0] == -1 and delta[0] == 0.0 and np.array_equal(members[0], u)
-    assert set(mode[1:]) == {0} and len(mode) == 1 + 2 * len(SLICE_OFFSETS)
+    assert set(mode[1:]) == {0}
     np.testing.assert_allclose(members[1:] - u, delta[1:, None] * v[:, 0], atol=1e-12)
-    # the - side reaches 2, 4 and 8 in ln eta_a; the + side stops at the box (ln 2 = 0.69)
+    # the - side reaches 2, 4 and 8 in ln eta_a; the + side stops at the box (ln 2 = 0.69),
+    # once: the cut points it would repeat are left out
     minus = np.sort(-delta[delta < 0])
     np.testing.assert_allclose(minus, 2.0 * np.array(SLICE_OFFSETS))
-    np.testing.assert_allclose(delta[delta > 0], math.log(2.0), rtol=1e-12)
+    np.testing.assert_allclose(delta[delta > 0], [math.log(2.0)], rtol=1e-12)
     assert np.all(members[:, 0] <= math.log(100.0) + 1e-12)
+    assert len(mode) == 1 + len(SLICE_OFFSETS) + 1
+
+
+def test_a_side_that_does_not_rise_is_sliced_further_out_and_only_that_side():
+    """The first batch's - side reaches R = 4 and its + side does not: only (mode 0, +) gets the
+    far batch, at 8 and 16 Fisher stds, and its end is then read between measured points."""
+    w = np.array([1.0])
+    v = np.eye(3)[:, :1]
+    _, mode, delta = slice_members(np.zeros(3), v, w)
+    rise = np.where(delta < 0, delta * delta, 0.05 * delta * delta)  # + side: 0.8 at 4
+    assert open_sides(mode, delta, rise) == {(0, 1.0)}
+    _, f_mode, f_delta = slice_members(np.zeros(3), v, w, offsets=FAR_OFFSETS,
+                                       sides={(0, 1.0)})
+    assert f_mode[0] == -1 and np.all(f_delta[1:] > 0)
+    np.testing.assert_allclose(f_delta[1:], FAR_OFFSETS)
+    all_delta = np.concatenate([delta, f_delta])
+    all_rise = np.concatenate([rise, 0.05 * f_delta ** 2])  # 3.2 at 8, 12.8 at 16
+    _, width, ends = sliced_eigenvalues(w, np.concatenate([mode, f_mode]), all_delta, all_rise)
+    assert ends[0, 0] == pytest.approx(2.0)
+    assert ends[0, 1] == pytest.approx(8.0 + 8.0 * (4.0 - 3.2) / (12.8 - 3.2))
+    assert width[0] == pytest.approx(ends[0, 1] / 2.0)
+    assert open_sides([-1, 0, 0], [0.0, -1.0, 1.0], [0.0, np.nan, 5.0]) == {(0, -1.0)}
 
 
 def test_scan_designs_parse_and_bad_ones_say_what_is_allowed():
@@ -106,3 +142,32 @@ def test_scan_designs_parse_and_bad_ones_say_what_is_allowed():
 def test_fit_spec_rejects_a_bad_scan(bad, match):
     with pytest.raises(ValueError, match=match):
         FitSpec(**bad)
+
+
+def test_slice_bounds_state_the_finite_ends_of_unconstrained_directions_in_words():
+    """A mode the slice left unconstrained (eigenvalue 0) with one finite 2-sigma end is a
+    one-sided bound; its orientation is the reported one (largest coefficient positive), so a
+    slice along -c bounds c from the other side. A mode still claimed is not a bound."""
+    import json
+
+    import xarray as xr
+
+    from inversion.directions import slice_bounds
+
+    v = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])  # mode 0 along -logit
+    ds = xr.Dataset({
+        "fisher_eigenvalues": (("mode",), [0.0, 0.0, 2.0]),
+        "fisher_eigenvectors": (("parameter", "mode"), v),
+        "slice_end": (("mode", "side"), [[0.5, np.inf], [np.inf, np.inf], [0.3, 0.3]]),
+        "eta_a": 1.0, "eta_f": 1.0, "mu_g": 0.525,  # u* = (0, 0, 0)
+    }, attrs={"snowjax_fit": json.dumps({"mu_bounds": [0.05, 1.0]}), "misfit_matches_data": 1})
+    bounds = slice_bounds(ds)
+    assert len(bounds) == 1  # mode 1 has no finite end, mode 2 is claimed
+    b = bounds[0]
+    np.testing.assert_allclose(b.coefficients, [0.0, 0.0, 1.0])
+    # the slice's - side along -logit is the + side of logit: logit mu_g < 0.5
+    assert b.lo == -math.inf and b.hi == pytest.approx(0.5)
+    assert b.words() == "1.00 logit mu_g < 0.5"
+    assert b.holds([0.0, 0.0, 0.4]) and not b.holds([0.0, 0.0, 0.6])
+    ds.attrs["misfit_matches_data"] = 0
+    assert slice_bounds(ds) == []
