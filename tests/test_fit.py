@@ -375,8 +375,9 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     constrained = np.flatnonzero(np.isfinite(w) & (w > 0))
     # something finite is said about a direction: a claim with a std, or where the direction
     # slices widened a claim beyond the prior box's width, a likelihood-ratio bound (which
-    # realization of this chaotic flow the platform gives decides which: 2026-12-22, a claim
-    # with std 1.4 in a single process, none under pytest-xdist)
+    # realization of this chaotic flow the platform gives decides which: 2026-12-22, in a
+    # single process a claim with std 1.4; under pytest-xdist no claim and the bound 0.03 ln
+    # eta_a + 0.99 ln eta_f + 0.14 logit mu_g > -0.97, truth -0.19)
     from inversion.directions import slice_bounds
 
     assert constrained.size + len(slice_bounds(ds)) >= 1
