@@ -576,15 +576,17 @@ def test_twin_experiment_with_known_cohesion_bounds_mu_g_from_below_and_covers_t
     (the base slips and the column runs away from the data), so that end is finite and lies
     below the true 0.25. Above the best point the slice is nearly flat: at this CI size (2.5 s
     of non-steady flow) a base that no longer slips gives about the same profile whatever
-    mu_g is (2026-12-22: chi2 0.50 at the best mu_g 0.44, 0.74 at mu_g 0.99). The local bowl
-    claimed 0.334 +- 0.125 there, half the prior box's std; the slice widened it (mode 0's
-    Fisher std 1.3 in u, slice std 7.9), so the test no longer asks for a tight two-sided
-    std. Whatever the fit reports covers the truth at 2 of its stds."""
+    mu_g is (2026-12-22, one process: chi2 0.59 at the best mu_g 0.334, 9.1 at 0.079, 0.56 at
+    0.99; the data exclude mu_g below 0.134). The local bowl claimed 0.334 +- 0.125 there,
+    half the prior box's std; the slice found the upper side open (its end 18.5 u), so the
+    test no longer asks for a tight two-sided std. Whatever the fit reports covers the truth
+    at 2 of its stds."""
     ds, spec1 = twin_mu
     est, std = float(ds["mu_g"]), float(ds["mu_g_std"])
     print(f"mu_g twin: {est:.3f} +- {std:.3f} (curvature {float(ds['mu_g_curvature_std']):.3f},"
           f" start spread {float(ds['mu_g_start_spread']):.3f}); slice ends "
-          f"{ds['slice_end'].values[0]}")
+          f"{ds['slice_end'].values[0]}; slice offsets {ds['slice_offset'].values.round(2)}, "
+          f"chi2 {ds['slice_loss'].values.round(3)}")
     assert ds.attrs["free_parameters"] == "mu_g" and ds.attrs["status"] == "complete"
     assert 1.0 <= float(ds.attrs["effective_data_points"]) <= int(ds.attrs["data_points"])
     assert std > 0.0 and (math.isinf(std) or abs(est - TRUTH[2]) <= 2.0 * std), (est, std)
