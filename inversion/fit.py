@@ -28,63 +28,26 @@ import optax
 import xarray as xr
 
 from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
-from inversion.directions import constrained_directions, slice_bounds
 from inversion.estimators import antithetic_gradient, quadratic_hessian
-from inversion.misfit import SimulatedProfile, dense_layer, make_misfit, misfit_terms
+from inversion.finish import POOR_CHI2, claimed_modes, curvature_donor, finish, misfit_warning
+from inversion.misfit import dense_layer, make_misfit, simulated_profile
 from inversion.profiles import VelocityProfile
-from inversion.slices import (
-    FAR_OFFSETS,
-    open_sides,
-    side_ends,
-    slice_members,
-    sliced_eigenvalues,
-)
 from inversion.uncertainty import (
     ETA_BOUNDS,
-    PARTIAL_DOC,
-    effective_points,
+    PARAMETERS,
     location_covariance,
     partial_uncertainties,
-    physical_std,
-    prior_variance,
 )
 from snowjax.plot import plot_fit
 
-__all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "curvature_donor",
-           "PARAMETERS", "misfit_warning", "claimed_modes",
+__all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states",
            # re-exported from their own modules, for existing imports
+           "PARAMETERS", "curvature_donor", "misfit_warning", "claimed_modes", "POOR_CHI2",
+           "simulated_profile",
            "to_unconstrained", "to_physical", "jacobian_diag", "antithetic_gradient",
            "quadratic_hessian", "location_covariance", "partial_uncertainties", "plot_fit"]
 
-PARAMETERS = ("eta_a", "eta_f", "mu_g")
 GRADIENTS = ("smooth", "ad")
-POOR_CHI2 = 4.0
-"""chi2 (mean squared normalised residual) above which the best fit is reported as not
-matching the data: the residuals average 2 of the data's sigma."""
-
-
-def misfit_warning(chi2: float) -> str | None:
-    """The log's warning for a best fit whose chi2 says the model misses the data, else None."""
-    if np.isfinite(chi2) and chi2 <= POOR_CHI2:
-        return None
-    return (f"warning: chi2 = {chi2:.3g} at the best fit (> {POOR_CHI2:g}): the simulated "
-            "profile does not match the data within their errors, so the values above are not a "
-            "fit of this profile, and the misfit's curvature there constrains nothing: every "
-            "direction is reported unconstrained, the posterior is the prior box "
-            "(docs/INVERSION.md, 'Identifiability')")
-
-
-def claimed_modes(eigenvalues, chi2: float) -> np.ndarray:
-    """Which Fisher modes a fit reports as constrained: those with eigenvalue > 0, and none
-    where the best point misses the data (:func:`misfit_warning`): that point is no minimum of
-    the data's misfit, so its curvature is no constraint (a twin far from its truth showed it
-    overconfident, issue 15).
-
-    Example::
-
-        claimed_modes([-1.0, 2.0, 5.0], 0.3)  # [False, True, True]
-    """
-    return (np.asarray(eigenvalues, float) > 0) & (misfit_warning(chi2) is None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,13 +170,6 @@ def fit_protocol(spec: FitSpec, transient: float):
     n_av = max(2, int(round(spec.average / dt_rec)))
     return Protocol(record_interval=dt_rec, record_duration=n_av * dt_rec, t_min=transient,
                     t_max=transient, fixed=True, min_frames=n_av)
-
-
-def simulated_profile(p) -> SimulatedProfile:
-    """The misfit's view of a recording's profiles ``p`` (height, velocity, velocity_std [M],
-    flow_height [])."""
-    return SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
-                            jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
 
 
 class Evaluator:
@@ -431,7 +387,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                     return ds
                 first, redoing = spec.max_iter, True  # straight to the curvature batch
                 # keep what the iterations wrote (the variables of an empty fit file, the
-                # optax state); the rest is the curvature batch's, rewritten by _finish
+                # optax state); the rest is the curvature batch's, rewritten by finish
                 keep = set(_empty(spec, base, profile, 1).data_vars)
                 ds = ds.drop_vars([k for k in ds.data_vars if k not in keep
                                    and not k.startswith(("opt_state_", "scan_"))]
@@ -537,7 +493,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 for s in range(n_s)))
             if done.all():
                 break
-        ds = _finish(ds, ev, spec, states, log, initial)
+        ds = finish(ds, ev, spec, states, log, initial)
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
         else:
@@ -631,247 +587,3 @@ def heal_states(states, err, group: int):
     if np.array_equal(idx, np.arange(err.size)):
         return states
     return jax.tree_util.tree_map(lambda x: x[idx], states)
-
-
-def curvature_donor(last_losses, start: int, per: int) -> int:
-    """The member (index into the last iteration's batch, ``per`` members per start) whose
-    state every curvature member continues from: ``start``'s member with the lowest finite
-    chi2 in the last iteration (its first member if none is finite)."""
-    last = np.asarray(last_losses, float).reshape(-1, per)[start]
-    ok = np.isfinite(last)
-    return start * per + (int(np.argmin(np.where(ok, last, np.inf))) if ok.any() else 0)
-
-
-def _finish(ds: xr.Dataset, ev: Evaluator, spec: FitSpec, states, log,
-            initial=None) -> xr.Dataset:
-    """Best iterate, curvature batch, uncertainties, fitted profile."""
-    n = int(ds.attrs["completed_iterations"])
-    loss = ds["loss"].values[:n]
-    window = loss[max(0, n - spec.patience):]
-    s_best = int(np.nanargmin(np.nanmean(window, 0)))
-    it_best = int(np.nanargmin(loss[:, s_best]))
-    u_best = ds["u"].values[it_best, s_best]
-    lo_hi = spec.mu_bounds
-    rng = np.random.default_rng(spec.seed + 1)
-    c = int(spec.curvature_pairs)
-    eps = rng.standard_normal((c, 3)) * spec.mask
-    d = np.concatenate([np.zeros((1, 3)), spec.curvature_step * eps,
-                        -spec.curvature_step * eps])
-    members = u_best[None, :] + d
-    # warm start every curvature member from one state: the best start's member that fitted
-    # best in the last iteration. One common state (not each slot's own) keeps the batch's
-    # differences due to the parameters, and a slot whose flow stopped or failed is not
-    # carried on (a stopped cohesive plug stays stopped: that was chi2's floor in a tail fit)
-    donor = None if states is None else curvature_donor(ds["sample_loss"].values[n - 1],
-                                                        s_best, 2 * spec.pairs)
-
-    def evaluate(m):
-        if donor is not None:
-            st = jax.tree_util.tree_map(lambda x: x[np.full(m.shape[0], donor)], states)
-            return ev(m, st, spec.relax)
-        st = None if initial is None else ev.warm_states(initial, m.shape[0])
-        return ev(m, st, spec.spinup)
-
-    losses, profiles, _, err = evaluate(members)
-    # the quadratic is fitted to the curvature batch and to every member the optimiser ran
-    # within radius R of u* (R = 2 max(h, s), free coordinates): the misfit is noisy, and
-    # the many samples along the path fix its bowl much better than 2C+1 local ones
-    fr = np.flatnonzero(spec.mask)
-    su = ds["sample_u"].values[:n].reshape(-1, 3)
-    sl = ds["sample_loss"].values[:n].ravel()
-    radius = 2.0 * max(spec.curvature_step, spec.smoothing)
-    near = np.isfinite(sl) & (np.linalg.norm((su - u_best)[:, fr], axis=1) <= radius)
-    d = np.concatenate([d, su[near] - u_best])
-    losses_all = np.concatenate([losses, sl[near]])
-    ok = np.isfinite(losses_all)
-    _, _, h_free = quadratic_hessian(d[ok][:, fr], losses_all[ok])  # the free block only
-    # where the fitted quadratic has its minimum, and how well the noisy samples place it
-    if np.all(np.linalg.eigvalsh(h_free) > 0):
-        d_star, cov_loc = location_covariance(d[ok][:, fr], losses_all[ok])
-    else:
-        d_star, cov_loc = np.zeros(fr.size), np.full((fr.size, fr.size), np.inf)
-    polished = bool(np.linalg.norm(d_star) <= 2.0 * spec.curvature_step)
-    if not polished and np.all(np.isfinite(cov_loc)):
-        cov_loc = cov_loc + np.outer(d_star, d_star)  # not used: its offset counts as error
-    u_best = u_best.copy()
-    if polished:
-        u_best[fr] += d_star
-    h = np.zeros((3, 3))
-    h[np.ix_(fr, fr)] = h_free
-    placement = np.zeros((3, 3))
-    placement[np.ix_(fr, fr)] = cov_loc
-    # the Fisher information counts the independent points the residuals hold: a smooth
-    # misfit of K bins (neighbours correlated) carries K_eff << K (docs/INVERSION.md)
-    k_eff, rho = float(ev.n_data), math.nan
-    if profiles[0] is not None:
-        terms = misfit_terms(simulated_profile(profiles[0]), ev.profile,
-                             height_mode=spec.height_mode, floor_m_s=spec.floor_m_s)
-        k_eff, rho = effective_points(np.asarray(terms.residual) / np.asarray(terms.sigma))
-    w_f, v_f = np.linalg.eigh(0.5 * k_eff * h_free)
-    constrained = claimed_modes(w_f, float(losses[0]))
-    sliced = {}
-    if spec.direction_slices and constrained.any():
-        # the misfit along each claimed direction: a bowl narrower than the misfit is widened
-        v_u = np.zeros((3, fr.size))
-        v_u[fr] = v_f
-        w_claim = np.where(constrained, w_f, np.nan)
-        s_members, s_mode, s_delta = slice_members(u_best, v_u, w_claim,
-                                                   eta_bounds=spec.eta_bounds)
-        s_loss = evaluate(s_members)[0]
-        s_rise = k_eff * (s_loss - s_loss[0])  # each batch's rise from its own u*
-        if far := open_sides(s_mode, s_delta, s_rise):  # measured further out, not extrapolated
-            f_members, f_mode, f_delta = slice_members(u_best, v_u, w_claim,
-                                                       eta_bounds=spec.eta_bounds,
-                                                       offsets=FAR_OFFSETS, sides=far)
-            f_loss = evaluate(f_members)[0]
-            s_mode, s_delta = np.concatenate([s_mode, f_mode]), np.concatenate([s_delta, f_delta])
-            s_loss = np.concatenate([s_loss, f_loss])
-            s_rise = np.concatenate([s_rise, k_eff * (f_loss - f_loss[0])])
-        w_sliced, s_width, s_ends = sliced_eigenvalues(w_claim, s_mode, s_delta, s_rise)
-        s_ends1 = side_ends(s_mode, s_delta, s_rise, w_claim.size, level=1.0)  # 68 %
-        log(f"direction slices ({s_loss.size} members, {len(far)} side(s) also at "
-            f"{', '.join(f'{o:g}' for o in FAR_OFFSETS)} Fisher stds): " + "; ".join(
-            f"mode {k}: Fisher std {1 / math.sqrt(w_f[k]):.2g}, slice std {s_width[k]:.2g} "
-            f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g}, 1-sigma ends "
-            f"-{s_ends1[k, 0]:.2g} / +{s_ends1[k, 1]:.2g})"
-            for k in np.flatnonzero(constrained)))
-        sliced = {"unsliced": np.where(constrained, w_f, np.nan), "mode": s_mode,
-                  "delta": s_delta, "loss": s_loss, "rise": s_rise, "width": s_width,
-                  "ends": s_ends, "ends1": s_ends1}
-        w_f = np.where(constrained, w_sliced, w_f)
-        constrained = claimed_modes(w_f, float(losses[0]))
-    # a claim must beat the prior box: a direction whose data std exceeds the box's std along it
-    # says nothing the box does not (eigenvalue 0: unconstrained)
-    prior_var = prior_variance(spec.mu_bounds, spec.eta_bounds)[fr]
-    weak = constrained & (w_f * np.einsum("ik,i,ik->k", v_f, prior_var, v_f) <= 1.0)
-    if weak.any():
-        log(f"{int(weak.sum())} direction(s) less constrained by the data than by the prior box:"
-            " reported unconstrained")
-        w_f = np.where(weak, 0.0, w_f)
-        constrained = claimed_modes(w_f, float(losses[0]))
-    matches = misfit_warning(float(losses[0])) is None
-    with np.errstate(divide="ignore"):
-        inv_w = np.where(constrained, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
-    var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit
-    fisher_var = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
-    var_u[fr] = fisher_var + np.diag(cov_loc)
-    w = np.full(3, np.nan)
-    v = np.zeros((3, 3))
-    w[: fr.size] = w_f
-    v[np.ix_(fr, np.arange(fr.size))] = v_f
-    jac = jacobian_diag(u_best, lo_hi)
-    theta_best = to_physical(u_best, lo_hi)
-    curv_std = physical_std(u_best, np.sqrt(var_u), lo_hi)  # not linearised (issue 15)
-    final_u = ds["u"].values[n - 1]
-    spread = np.std(to_physical(final_u, lo_hi), axis=0, ddof=1) if final_u.shape[0] > 1 \
-        else np.full(3, np.nan)
-    std = np.fmax(curv_std, spread)
-    ds = ds.assign({
-        "hessian": (("parameter", "parameter_"), h,
-                    {"long_name": "Hessian of chi2 in u (quadratic fit of the curvature batch)"}),
-        "fisher_eigenvalues": (("mode",), w, {"long_name": "eigenvalues of K_eff/2 H over the "
-                                                          "free parameters, each claimed one at "
-                                                          "most 1 / slice_std^2 (NaN: unused "
-                                                          "mode); <= 0: unconstrained "
-                                                          "direction"}),
-        "fisher_eigenvectors": (("parameter", "mode"), v, {"long_name": "eigenvectors (columns) "
-                                                                        "in u"}),
-        "curvature_loss": (("curvature_member",), losses_all,
-                           {"long_name": "chi2 of the quadratic fit's samples: the curvature "
-                                         "batch at u* + d (member 0: u*), then the optimiser's "
-                                         "members within R"}),
-        "curvature_offset": (("curvature_member", "parameter"), d),
-        "placement_covariance": (("parameter", "parameter_"), placement, {
-            "long_name": "covariance in u of the fitted quadratic's minimum (the regression's "
-                         "placement; inf where the bowl is not positive definite)"}),
-    })
-    if sliced:
-        pad = np.full(3, np.nan)
-        pad[: fr.size] = sliced["unsliced"]
-        width = np.full(3, np.nan)
-        width[: fr.size] = sliced["width"]
-        ends = np.full((3, 2), np.nan)
-        ends[: fr.size] = sliced["ends"]
-        ends1 = np.full((3, 2), np.nan)
-        ends1[: fr.size] = sliced["ends1"]
-        ds = ds.assign({
-            "slice_end_1sigma": (("mode", "side"), ends1, {
-                "long_name": "as slice_end, where -2 ln L first rises by 1 (the 68 % "
-                             "likelihood-ratio end)"}),
-            "slice_end": (("mode", "side"), ends, {
-                "long_name": "distance in u from u* along the mode's eigenvector (side 0: -, "
-                             "1: +) where the slice's -2 ln L first rises by 4 (inf: it does "
-                             "not; NaN: not sliced)"}),
-            "fisher_eigenvalues_unsliced": (("mode",), pad, {
-                "long_name": "eigenvalues of K'/2 H before the direction slices (NaN: not "
-                             "claimed)"}),
-            "slice_std": (("mode",), width, {
-                "long_name": "std of each claimed direction read off its slice (the larger "
-                             "side's likelihood-ratio 2-sigma end / 2; inf: no rise)"}),
-            "slice_mode": (("slice_member",), sliced["mode"], {
-                "long_name": "the mode each slice member lies along (-1: u*, the reference of "
-                             "the members after it in its batch)"}),
-            "slice_offset": (("slice_member",), sliced["delta"], {
-                "long_name": "offset along the mode's eigenvector in u"}),
-            "slice_loss": (("slice_member",), sliced["loss"], {"long_name": "chi2 of each slice "
-                                                                            "member"}),
-            "slice_rise": (("slice_member",), sliced["rise"], {
-                "long_name": "rise of -2 ln L, K_eff (chi2 - chi2 at u* of the same batch)"}),
-        })
-    ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
-    for k, name in enumerate(PARAMETERS):
-        ds[name] = ((), float(theta_best[k]), {"long_name": f"best {name}"})
-        ds[f"{name}_std"] = ((), float(std[k]), {"long_name": f"uncertainty of {name}: max of "
-                                                              "curvature and start spread"})
-        ds[f"{name}_curvature_std"] = ((), float(curv_std[k]), {
-            "long_name": f"{name} uncertainty from the curvature batch: Fisher (data) and the "
-                         "regression's placement of the minimum (evaluation noise)"})
-        ds[f"{name}_start_spread"] = ((), float(spread[k]))
-        ds[f"u_{name}_std"] = ((), float(max(math.sqrt(var_u[k]), spread[k] / jac[k]
-                                             if np.isfinite(spread[k]) else 0.0)))
-    ds.attrs["misfit_matches_data"] = int(matches)
-    ds.attrs["data_points"] = int(ev.n_data)
-    ds.attrs["effective_data_points"] = k_eff  # the Fisher's K: K (1 - rho) / (1 + rho)
-    ds.attrs["residual_lag1_correlation"] = rho
-    partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
-    for name, doc in PARTIAL_DOC.items():
-        for k, pname in enumerate(PARAMETERS):
-            ds[f"{pname}_{name}"] = ((), float(partial[name][k]), {"long_name": doc})
-    for k, pname in enumerate(PARAMETERS):
-        ds[f"u_{pname}_posterior_std"] = ((), float(partial["u_posterior_std"][k]), {
-            "long_name": f"posterior std of u_{pname} (ln eta or logit mu_g) with the prior box"})
-    ds.attrs["best_start"], ds.attrs["best_iteration"] = s_best, it_best
-    ds.attrs["polished"] = int(polished)  # best = curvature-batch minimum (within 2 h of u*)
-    try:
-        import resource
-
-        ds.attrs["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    except ImportError:  # pragma: no cover (not on Windows)
-        pass
-    ds.attrs["unconstrained_directions"] = int(np.sum(~constrained))
-    ds.attrs["free_parameters"] = ",".join(spec.free)
-    p = profiles[0]
-    if p is not None:
-        ds = ds.assign_coords(fit_height=("fit_height", p.height, {"units": "m"}))
-        ds["fit_velocity"] = (("fit_height",), p.velocity, {"units": "m s-1"})
-        ds["fit_velocity_std"] = (("fit_height",), p.velocity_std, {"units": "m s-1"})
-        ds["fit_flow_height"] = ((), p.flow_height, {"units": "m"})
-        ds["fit_loss"] = ((), float(losses[0]), {"long_name": "chi2 at the best parameters"})
-    log("best: " + ", ".join(f"{nm} = {theta_best[k]:.3g} +- {std[k]:.2g}"
-                             for k, nm in enumerate(PARAMETERS)) +
-        f" (chi2 {losses[0]:.3f}; {int(np.sum(~constrained))} unconstrained direction(s))")
-    if (warning := misfit_warning(float(losses[0]))) is not None:
-        log(warning)
-    fixed = "; ".join(d.words() for d in constrained_directions(ds))
-    ds.attrs["constrained_directions"] = fixed
-    log(f"what the data fix (u = ln eta_a, ln eta_f, logit mu_g): {fixed or 'nothing'}")
-    bounds = "; ".join(b.words() for b in slice_bounds(ds))
-    ds.attrs["slice_bounds"] = bounds
-    if bounds:
-        log(f"what the slices bound, at 2 sigma (likelihood ratio along a direction): {bounds}")
-    if not np.all(constrained):
-        log(f"with the prior box (eta in {spec.eta_bounds}, mu_g in {spec.mu_bounds}): " +
-            ", ".join(f"{nm} = {theta_best[k]:.3g} +- {partial['posterior_std'][k]:.2g} "
-                      f"(95 % in {partial['posterior_lo'][k]:.3g} .. "
-                      f"{partial['posterior_hi'][k]:.3g})" for k, nm in enumerate(PARAMETERS)))
-    return ds

@@ -27,6 +27,7 @@ import numpy as np
 from inversion.profiles import VelocityProfile
 
 __all__ = [
+    "simulated_profile",
     "DEFAULT_FLOOR_M_S",
     "DEFAULT_MISSING_PENALTY",
     "HeightMode",
@@ -65,6 +66,13 @@ class SimulatedProfile(NamedTuple):
     velocity: jax.Array
     velocity_std: jax.Array
     flow_height: jax.Array
+
+
+def simulated_profile(p) -> SimulatedProfile:
+    """The misfit's view of a recording's profiles ``p`` (height, velocity, velocity_std [M],
+    flow_height [])."""
+    return SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
+                            jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
 
 
 class MisfitTerms(NamedTuple):

@@ -92,13 +92,21 @@ def open_sides(mode, delta, rise, level: float = LEVEL) -> set:
     """
     mode, delta, rise = (np.asarray(a) for a in (mode, delta, rise))
     out = set()
-    for k in np.unique(mode[mode >= 0]):
-        for sign in (-1.0, 1.0):
-            side = (mode == k) & (np.sign(delta) == sign)
-            r = rise[side]
-            if side.any() and not (np.isfinite(r) & (r >= level)).any():
-                out.add((int(k), sign))
+    for k, _, sign, side in _sides(mode, delta, np.unique(mode[mode >= 0])):
+        r = rise[side]
+        if not (np.isfinite(r) & (r >= level)).any():
+            out.add((int(k), sign))
     return out
+
+
+def _sides(mode, delta, modes):
+    """(k, j, sign, mask) for each measured side of each mode k in ``modes``: j = 0 (sign -1)
+    or 1 (sign +1), mask the side's members."""
+    for k in modes:
+        for j, sign in enumerate((-1.0, 1.0)):
+            side = (mode == k) & (np.sign(delta) == sign)
+            if side.any():
+                yield k, j, sign, side
 
 
 def side_end(delta, rise, level: float = LEVEL) -> float:
@@ -132,11 +140,8 @@ def side_ends(mode, delta, rise, n_modes: int, level: float = LEVEL) -> np.ndarr
     mode not sliced, or a side the box cut to nothing."""
     mode, delta, rise = (np.asarray(a) for a in (mode, delta, rise))
     ends = np.full((n_modes, 2), np.nan)
-    for k in range(n_modes):
-        for j, sign in enumerate((-1.0, 1.0)):
-            side = (mode == k) & (np.sign(delta) == sign)
-            if side.any():
-                ends[k, j] = side_end(delta[side], rise[side], level)
+    for k, j, _, side in _sides(mode, delta, range(n_modes)):
+        ends[k, j] = side_end(delta[side], rise[side], level)
     return ends
 
 
