@@ -12,12 +12,18 @@ fitted to the slice (the fixed combination and the free one, with their curvatur
 Usage::
 
     python benchmarks/identifiability.py front --quick --out docs/identifiability_front_quick
-    python benchmarks/identifiability.py tail --fit docs/fits/tail_full.nc --out ...
+    python benchmarks/identifiability.py tail --fit docs/fits/tail_full.nc \
+        --warm-from out/reproduce_s1/scenario_7.nc --spinup 20 --out ...
+
+At full size every member starts from the cold start with 60 s of spin-up unless
+``--warm-from`` gives a steady state of the same column (the fit's own warm start), from which
+each member runs ``--spinup`` s (default: the fit's) before its average.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -66,7 +72,17 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=5, help="points per axis (>= 3)")
     ap.add_argument("--span", type=float, default=1.5, help="half-width in u")
     ap.add_argument("--cpu-devices", type=int, default=2)
+    ap.add_argument("--warm-from", type=Path, help="start every member from the final state "
+                                                   "in this result file (full size)")
+    ap.add_argument("--spinup", type=float, help="seconds before the average (default: the "
+                                                 "fit protocol's)")
+    ap.add_argument("--average", type=float, help="seconds of the average (default: the fit "
+                                                  "protocol's)")
     a = ap.parse_args(argv)
+    if a.warm_from is not None and a.quick:
+        ap.error("--warm-from is for full size; --quick starts from data/fit_quick_start.nc")
+    if a.warm_from is not None and not a.warm_from.is_file():
+        ap.error(f"--warm-from: no such file {a.warm_from}")
     if a.n < 3:
         ap.error(f"--n must be >= 3, got {a.n}")
     if not a.span > 0:
@@ -84,6 +100,12 @@ def main(argv=None):
 
     prof = load_default(a.profile) if a.profile in DEFAULT_PROFILES else load_profile(a.profile)
     base, spec = fit_settings(a.quick)
+    for name in ("spinup", "average"):
+        if getattr(a, name) is not None:
+            try:
+                spec = dataclasses.replace(spec, **{name: getattr(a, name)})
+            except ValueError as e:
+                ap.error(str(e))
     if a.fit is not None:
         with xr.open_dataset(a.fit) as f:
             centre = [float(f[k]) for k in ("eta_a", "eta_f", "mu_g")]
@@ -94,7 +116,12 @@ def main(argv=None):
     u_star = to_unconstrained(np.array(centre), spec.mu_bounds)
     members = grid(u_star, a.n, a.span)
     ev = Evaluator(prof, base, spec)
-    states = ev.warm_states(quick_initial(), len(members)) if a.quick else None
+    initial = quick_initial() if a.quick else None
+    if a.warm_from is not None:
+        from snowjax.io import read_result, warm_start_from_dataset
+
+        initial = warm_start_from_dataset(read_result(a.warm_from, attrs=()), str(a.warm_from))
+    states = None if initial is None else ev.warm_states(initial, len(members))
     transient = spec.spinup
     t0 = time.perf_counter()
     chi2, _, _, err = ev(members, states, transient)
@@ -104,6 +131,8 @@ def main(argv=None):
     ds = xr.Dataset(attrs=dict(profile=prof.name or a.profile, quick=int(a.quick),
                                centre_eta_a=centre[0], centre_eta_f=centre[1],
                                centre_mu_g=centre[2], wall_time_s=wall,
+                               warm_from=str(a.warm_from or ""), spinup_s=spec.spinup,
+                               average_s=spec.average,
                                mu_bounds=json.dumps(list(spec.mu_bounds))))
     summary = {}
     for k, (xa, ya, (i, j)) in enumerate(SLICES):

@@ -117,7 +117,8 @@ def slice_bounds(ds) -> list[Bound]:
     sliced mode that ends unconstrained (eigenvalue <= 0: the slice found no rise, or a width
     beyond the prior box's) and has a finite 2-sigma end on a side, as the likelihood-ratio
     bound c . u > lo and/or c . u < hi (none where the best point misses the data, or the file
-    has no slices).
+    has no slices). An end past the side's farthest slice member is extrapolated, not
+    measured, and bounds nothing.
 
     Example::
 
@@ -129,9 +130,18 @@ def slice_bounds(ds) -> list[Bound]:
     mu_bounds = tuple(json.loads(ds.attrs["snowjax_fit"])["mu_bounds"])
     w = np.asarray(ds["fisher_eigenvalues"].values, float)
     v = np.asarray(ds["fisher_eigenvectors"].values, float)
-    ends = np.asarray(ds["slice_end"].values, float)
+    ends = np.array(ds["slice_end"].values, float)  # a copy: extrapolated ends become inf
     theta = np.array([float(ds[n]) for n in ("eta_a", "eta_f", "mu_g")])
     u_best = to_unconstrained(theta, mu_bounds)
+    if "slice_offset" in ds:  # an end no member reached is an extrapolation: no bound
+        mode = np.asarray(ds["slice_mode"].values)
+        offset = np.asarray(ds["slice_offset"].values, float)
+        for k in range(ends.shape[0]):
+            for j, sign in enumerate((-1.0, 1.0)):
+                side = (mode == k) & (np.sign(offset) == sign)
+                reach = float(np.abs(offset[side]).max()) if side.any() else 0.0
+                if np.isfinite(ends[k, j]) and ends[k, j] > reach * (1 + 1e-9):
+                    ends[k, j] = math.inf
     out = []
     for k in range(w.size):
         if not np.isfinite(ends[k]).any() or (np.isfinite(w[k]) and w[k] > 0):

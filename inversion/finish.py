@@ -152,14 +152,24 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
     v_u = np.zeros((3, fr.size))
     v_u[fr] = v_f
     w_claim = np.where(constrained, w_f, np.nan)
+
+    def run(members, delta):
+        loss, _, _, err = evaluate(members)
+        if (bad := np.flatnonzero(np.asarray(err))).size:  # left out: NaN rise
+            from snowjax.state import describe_error
+
+            log(f"{bad.size} slice member(s) failed, left out of the slice: " + "; ".join(
+                f"offset {delta[m]:+.2g} u ({describe_error(int(err[m]))})" for m in bad))
+        return loss
+
     s_members, s_mode, s_delta = slice_members(u_best, v_u, w_claim, eta_bounds=spec.eta_bounds)
-    s_loss = evaluate(s_members)[0]
+    s_loss = run(s_members, s_delta)
     s_rise = k_eff * (s_loss - s_loss[0])  # each batch's rise from its own u*
     if far := open_sides(s_mode, s_delta, s_rise):  # measured further out, not extrapolated
         f_members, f_mode, f_delta = slice_members(u_best, v_u, w_claim,
                                                    eta_bounds=spec.eta_bounds,
                                                    offsets=FAR_OFFSETS, sides=far)
-        f_loss = evaluate(f_members)[0]
+        f_loss = run(f_members, f_delta)
         s_mode, s_delta = np.concatenate([s_mode, f_mode]), np.concatenate([s_delta, f_delta])
         s_loss = np.concatenate([s_loss, f_loss])
         s_rise = np.concatenate([s_rise, k_eff * (f_loss - f_loss[0])])
@@ -171,8 +181,15 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
             f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g}, 1-sigma ends "
             f"-{s_ends1[k, 0]:.2g} / +{s_ends1[k, 1]:.2g})"
             for k in np.flatnonzero(constrained)))
+    low = int(np.nanargmin(s_rise)) if np.isfinite(s_rise).any() else 0
+    if s_rise[low] < -1.0:  # below u* by more than a 1-sigma step's rise
+        log(f"warning: the slice member at {s_delta[low]:+.2g} u along mode {s_mode[low]} fits "
+            f"better than u* (-2 ln L lower by {-s_rise[low]:.2g}): u* is not the misfit's "
+            "minimum along that direction, and its interval is measured from u* "
+            "(docs/INVERSION.md, 'Direction slices')")
     sliced = {"unsliced": w_claim, "mode": s_mode, "delta": s_delta, "loss": s_loss,
-              "rise": s_rise, "width": s_width, "ends": s_ends, "ends1": s_ends1}
+              "rise": s_rise, "width": s_width, "ends": s_ends, "ends1": s_ends1,
+              "lowest": float(s_rise[low])}
     return np.where(constrained, w_sliced, w_f), sliced
 
 
@@ -309,6 +326,7 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     })
     if sliced:
         ds = ds.assign(_slice_variables(sliced, fr.size))
+        ds.attrs["slice_lowest_rise"] = sliced["lowest"]  # < 0: a member fits better than u*
     ds = ds.assign_coords(parameter_=list(PARAMETERS), mode=np.arange(3))
     for k, name in enumerate(PARAMETERS):
         ds[name] = ((), float(theta_best[k]), {"long_name": f"best {name}"})

@@ -45,7 +45,9 @@ if full.exists():
             print(f"{name} = {float(res[name]):.3g}: std {float(res[name + '_std']):.2g}, "
                   f"with the prior box {part['posterior_std'][k]:.2g}, 95 % in "
                   f"{part['posterior_lo'][k]:.3g} .. {part['posterior_hi'][k]:.3g}")
-        print("what the data fix:", "; ".join(d.words() for d in constrained_directions(res)))
+        print("what the data fix:",
+              "; ".join(d.words() for d in constrained_directions(res)) or "nothing")
+        print("what the slices bound, at 2 sigma:", res.attrs.get("slice_bounds") or "nothing")
     png = full.with_suffix(".png")
     if png.exists():
         display(Image(filename=str(png)))
@@ -74,9 +76,10 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             'plt.xlabel("velocity [m/s]")\nplt.ylabel("height [m]")\nplt.title(profile.name)\n'
             'plt.show()'),
         nbf.v4.new_markdown_cell(
-            "The quick settings run short, non-steady flows on a 0.96 m x 0.8 m column, so the "
-            "fitted numbers demonstrate the method and its diagnostics; they are not a physical "
-            "fit of the field data."),
+            "The quick settings fit on a 0.96 m long, full-depth column started from the "
+            "steady flow shipped in `data/fit_quick_start.nc`, with short relaxations and "
+            "averages, so the fitted numbers demonstrate the method and its diagnostics; the "
+            "full-size result below is the fit of the field profile."),
         nbf.v4.new_code_cell(
             f'ds = fit(profile, base, spec, out="fit_{which}.nc", log=print)\n'
             'for k in ("eta_a", "eta_f", "mu_g"):\n'
@@ -91,7 +94,7 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
         nbf.v4.new_markdown_cell(
             "## The full-size result\n\n"
             f"`docs/fits/{which}_full.nc` holds the full-size fit of this profile (1329 disks, "
-            "15 min on 2 cores from a steady state; its command is in docs/RESULTS.md). "
+            "10-20 min on 2 cores from a steady state; its command is in docs/RESULTS.md). "
             "Where a direction is unconstrained, every `*_std` is infinite; "
             "`*_posterior_std` and the interval `*_posterior_lo` .. `*_posterior_hi` bound "
             "that direction by the fit's prior box (see "

@@ -419,6 +419,11 @@ def fit(
                                    "start"),
     spinup: float = typer.Option(None, "--spinup", help="seconds run before the first average "
                                  "(default: 60 s full, 2 s quick)"),
+    relax: float = typer.Option(None, "--relax", help="seconds each member runs at its new "
+                                "parameters before its average (default: 2 s full, 0.5 s "
+                                "quick)"),
+    average: float = typer.Option(None, "--average", help="seconds of each member's profile "
+                                  "average (default: 5 s full, 1 s quick)"),
     redo_curvature: bool = typer.Option(False, "--redo-curvature", help="OUT is finished: run "
                                         "its curvature batch again, every member from the "
                                         "initial state with the full spin-up, and rewrite the "
@@ -474,7 +479,8 @@ def fit(
         if starts is not None:
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
         for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
-                        ("spinup", spinup), ("ad_window", ad_window), ("ad_windows", ad_windows)):
+                        ("spinup", spinup), ("relax", relax), ("average", average),
+                        ("ad_window", ad_window), ("ad_windows", ad_windows)):
             if v is not None:
                 changes[name] = v
         spec = dataclasses.replace(spec, **changes)

@@ -631,6 +631,8 @@ def test_plot_command_draws_a_fit_file(twin, tmp_path):
     (["front", "--scan", "corners", "--scan-keep", "9"], "--scan-keep must be in 1..8"),
     (["front", "--scan", "0.3,0.3"], "a point is 'eta_a,eta_f,mu_g'"),
     (["front", "--scan", "1,1,0.4;1,1,0.5;1,1,1.4"], "scan point mu_g 1.4 must lie"),
+    (["front", "--relax", "0"], "relax must be > 0, got 0"),
+    (["front", "--average", "0.01"], "average must span at least two record intervals"),
 ])
 def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
     import xarray as xr
@@ -838,10 +840,12 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(run_file, tmp_path):
     assert prof.provenance.startswith("simulation, not field data")
     assert dict(prof.extra)["truth_mu_g"] == "0.5"
     res = cli.invoke(app, ["fit", str(truth), "--out", str(tmp_path / "fit.nc"),
-                           *QUICK_CLI_FIT])
+                           *QUICK_CLI_FIT, "--relax", "0.4", "--average", "0.6"])
     assert res.exit_code == 0, res.output
     assert "dropped" in res.output
     fitted = read_dataset(tmp_path / "fit.nc")
+    spec = json.loads(fitted.attrs["snowjax_fit"])
+    assert (spec["relax"], spec["average"]) == (0.4, 0.6)  # the protocol the options set
     assert fitted.attrs["profile_provenance"].startswith("simulation, not field data")
     assert fitted.attrs["profile_truth_mu_g"] == "0.5"
     assert int(fitted.attrs["completed_iterations"]) == 1

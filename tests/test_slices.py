@@ -147,7 +147,8 @@ def test_fit_spec_rejects_a_bad_scan(bad, match):
 def test_slice_bounds_state_the_finite_ends_of_unconstrained_directions_in_words():
     """A mode the slice left unconstrained (eigenvalue 0) with one finite 2-sigma end is a
     one-sided bound; its orientation is the reported one (largest coefficient positive), so a
-    slice along -c bounds c from the other side. A mode still claimed is not a bound."""
+    slice along -c bounds c from the other side. A mode still claimed is not a bound, and
+    neither is an end extrapolated past the side's farthest member."""
     import json
 
     import xarray as xr
@@ -159,6 +160,9 @@ def test_slice_bounds_state_the_finite_ends_of_unconstrained_directions_in_words
         "fisher_eigenvalues": (("mode",), [0.0, 0.0, 2.0]),
         "fisher_eigenvectors": (("parameter", "mode"), v),
         "slice_end": (("mode", "side"), [[0.5, np.inf], [np.inf, np.inf], [0.3, 0.3]]),
+        # the members: u*, mode 0 at -0.25, -1 and +1, mode 2 at -+0.4
+        "slice_mode": (("slice_member",), [-1, 0, 0, 0, 2, 2]),
+        "slice_offset": (("slice_member",), [0.0, -0.25, -1.0, 1.0, -0.4, 0.4]),
         "eta_a": 1.0, "eta_f": 1.0, "mu_g": 0.525,  # u* = (0, 0, 0)
     }, attrs={"snowjax_fit": json.dumps({"mu_bounds": [0.05, 1.0]}), "misfit_matches_data": 1})
     bounds = slice_bounds(ds)
@@ -169,5 +173,42 @@ def test_slice_bounds_state_the_finite_ends_of_unconstrained_directions_in_words
     assert b.lo == -math.inf and b.hi == pytest.approx(0.5)
     assert b.words() == "1.00 logit mu_g < 0.5"
     assert b.holds([0.0, 0.0, 0.4]) and not b.holds([0.0, 0.0, 0.6])
+    # the same end when the side's members reach only 0.25 (quadratic extrapolation): no bound
+    ds["slice_offset"] = ("slice_member", [0.0, -0.25, -0.1, 1.0, -0.4, 0.4])
+    assert slice_bounds(ds) == []
+    assert ds["slice_end"].values[0, 0] == 0.5  # the file's end itself is kept
+    ds["slice_offset"] = ("slice_member", [0.0, -0.25, -1.0, 1.0, -0.4, 0.4])
     ds.attrs["misfit_matches_data"] = 0
     assert slice_bounds(ds) == []
+
+
+def test_the_fit_logs_a_slice_member_that_beats_u_star_and_one_that_failed():
+    """finish's slice stage on a known misfit: chi2 = 0.5 + (c . (u - u0))^2 / 2 along the
+    claimed direction c = e_mu, with its minimum u0 one u above u*: the + side's members fit
+    better than u* (a rise below -1), which the log must say, and the member whose simulation
+    failed (error code 1) is named and left out, not counted as a rise."""
+    from inversion.finish import _slice
+    from snowjax.state import describe_error
+
+    u_star, k_eff = np.zeros(3), 4.0
+    spec = FitSpec(starts=((1.0, 1.0, 0.5),))
+
+    def evaluate(members):
+        d = members[:, 2] - 1.0
+        loss = 0.5 + 0.5 * d * d
+        err = np.zeros(len(members), int)
+        err[-1] = 1  # the batch's last member failed
+        return np.where(err, np.nan, loss), None, None, err
+
+    lines = []
+    v = np.eye(3)
+    w = np.array([np.nan, np.nan, 4.0])  # mode 2 claimed, Fisher std 0.5
+    w_new, rec = _slice(evaluate, u_star, v, w, np.array([False, False, True]), k_eff, spec,
+                        lines.append)
+    text = "\n".join(lines)
+    assert "fits better than u*" in text and "along mode 2" in text
+    # the best member: +1 u (2 Fisher stds) where chi2 = 0.5 against u*'s 1.0: rise -2
+    assert rec["lowest"] == pytest.approx(k_eff * (0.5 - 1.0))
+    assert "slice member(s) failed" in text and describe_error(1) in text
+    assert np.isnan(rec["rise"][rec["loss"] != rec["loss"]]).all()
+    assert w_new[2] <= 4.0  # a slice only widens
