@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from inversion.coordinates import to_unconstrained
+from inversion.slices import side_reach
 
 __all__ = ["Direction", "Bound", "constrained_directions", "slice_bounds", "U_NAMES"]
 
@@ -134,14 +135,8 @@ def slice_bounds(ds) -> list[Bound]:
     theta = np.array([float(ds[n]) for n in ("eta_a", "eta_f", "mu_g")])
     u_best = to_unconstrained(theta, mu_bounds)
     if "slice_offset" in ds:  # an end no member reached is an extrapolation: no bound
-        mode = np.asarray(ds["slice_mode"].values)
-        offset = np.asarray(ds["slice_offset"].values, float)
-        for k in range(ends.shape[0]):
-            for j, sign in enumerate((-1.0, 1.0)):
-                side = (mode == k) & (np.sign(offset) == sign)
-                reach = float(np.abs(offset[side]).max()) if side.any() else 0.0
-                if np.isfinite(ends[k, j]) and ends[k, j] > reach * (1 + 1e-9):
-                    ends[k, j] = math.inf
+        reach = side_reach(ds["slice_mode"].values, ds["slice_offset"].values, ends.shape[0])
+        ends[np.isfinite(ends) & (ends > reach * (1 + 1e-9))] = math.inf
     out = []
     for k in range(w.size):
         if not np.isfinite(ends[k]).any() or (np.isfinite(w[k]) and w[k] > 0):

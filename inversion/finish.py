@@ -36,6 +36,7 @@ from inversion.uncertainty import (
     physical_std,
     prior_variance,
 )
+from snowjax.state import describe_error
 
 __all__ = ["finish", "POOR_CHI2", "misfit_warning", "claimed_modes", "curvature_donor", "Bowl",
            "best_iterate", "fit_bowl"]
@@ -156,8 +157,6 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
     def run(members, delta):
         loss, _, _, err = evaluate(members)
         if (bad := np.flatnonzero(np.asarray(err))).size:  # left out: NaN rise
-            from snowjax.state import describe_error
-
             log(f"{bad.size} slice member(s) failed, left out of the slice: " + "; ".join(
                 f"offset {delta[m]:+.2g} u ({describe_error(int(err[m]))})" for m in bad))
         return loss

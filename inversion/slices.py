@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 __all__ = ["SLICE_OFFSETS", "FAR_OFFSETS", "slice_members", "open_sides", "sliced_eigenvalues",
-           "side_end", "side_ends"]
+           "side_end", "side_ends", "side_reach"]
 
 SLICE_OFFSETS = (1.0, 2.0, 4.0)
 """|delta| of each side's members, in the direction's Fisher std."""
@@ -143,6 +143,21 @@ def side_ends(mode, delta, rise, n_modes: int, level: float = LEVEL) -> np.ndarr
     for k, j, _, side in _sides(mode, delta, range(n_modes)):
         ends[k, j] = side_end(delta[side], rise[side], level)
     return ends
+
+
+def side_reach(mode, delta, n_modes: int) -> np.ndarray:
+    """[n_modes, 2] the farthest |delta| each mode's (- side, + side) members reach (0 where a
+    side has none): an end beyond it is extrapolated, not measured.
+
+    Example::
+
+        side_reach([-1, 0, 0, 0], [0.0, -1.0, 1.0, 2.0], 1)   # [[1.0, 2.0]]
+    """
+    mode, delta = np.asarray(mode), np.asarray(delta, float)
+    reach = np.zeros((n_modes, 2))
+    for k, j, _, side in _sides(mode, delta, range(n_modes)):
+        reach[k, j] = float(np.abs(delta[side]).max())
+    return reach
 
 
 def sliced_eigenvalues(w, mode, delta, rise):

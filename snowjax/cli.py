@@ -418,7 +418,7 @@ def fit(
                                    "scenario of the same column and seed) instead of the cold "
                                    "start"),
     spinup: float = typer.Option(None, "--spinup", help="seconds run before the first average "
-                                 "(default: 60 s full, 2 s quick)"),
+                                 "(default: 60 s full, 1 s quick)"),
     relax: float = typer.Option(None, "--relax", help="seconds each member runs at its new "
                                 "parameters before its average (default: 2 s full, 0.5 s "
                                 "quick)"),

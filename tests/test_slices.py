@@ -13,6 +13,7 @@ from inversion.slices import (
     open_sides,
     side_end,
     side_ends,
+    side_reach,
     slice_members,
     sliced_eigenvalues,
 )
@@ -212,3 +213,10 @@ def test_the_fit_logs_a_slice_member_that_beats_u_star_and_one_that_failed():
     assert "slice member(s) failed" in text and describe_error(1) in text
     assert np.isnan(rec["rise"][rec["loss"] != rec["loss"]]).all()
     assert w_new[2] <= 4.0  # a slice only widens
+
+
+def test_side_reach_is_each_side_s_farthest_member():
+    """The reach that separates a measured end from an extrapolated one: the largest |delta|
+    per (mode, side), 0 where a side has no member, u* (mode -1) ignored."""
+    reach = side_reach([-1, 0, 0, 0, 2, -1, 2], [0.0, -1.0, 1.0, 2.5, 0.4, 0.0, 0.8], 3)
+    np.testing.assert_array_equal(reach, [[1.0, 2.5], [0.0, 0.0], [0.0, 0.8]])
