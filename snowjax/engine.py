@@ -30,7 +30,7 @@ from .spec import RunSpec
 from .stability import check_time_step
 from .state import ContactHistory, ErrorCode, State
 from .step import kinetic_energy, needs_rebuild, simulator
-from .table import remap_table_history
+from .table import bonded_rows, bonded_rows_of_pairs, remap_table_history
 
 __all__ = ["BatchEngine", "engine_for", "WarmStart", "member_params", "make_params",
            "observe", "snapshot"]
@@ -230,9 +230,12 @@ class BatchEngine:
             raise ValueError("warm start does not belong to this column: its radii differ from "
                              f"the packing ({np.shape(ws.radius)} disks vs {radius.shape})")
         position = jnp.asarray(ws.position, self.dtype)
-        nbrs = self.sim.builder.rebuild(position, self._table)  # same capacity: no recompile
+        builder = self.sim.builder
+        bonded = bonded_rows_of_pairs(ws.pairs, ws.history.bond, builder.n_rows,
+                                      builder.n_total)
+        nbrs = builder.rebuild(position, self._table, bonded)  # same capacity: no recompile
         if bool(nbrs.did_buffer_overflow):
-            nbrs = self.sim.builder.allocate(position)
+            nbrs = builder.allocate(position, bonded=bonded)
         state = self.sim.init_fn(position, ws.velocity, ws.angular_velocity, neighbors=nbrs)
         old = ContactHistory(*(jnp.asarray(h, self.dtype) for h in ws.history))
         flat, err = remap_history(jnp.asarray(ws.pairs), old, state.neighbors.idx,
@@ -328,8 +331,9 @@ class BatchEngine:
         self.reallocations += 1
         builder = self.sim.builder
         pos = np.asarray(states.position)
-        tables = [builder.allocate(jnp.asarray(pos[m]), extra_capacity=self.extra_capacity)
-                  for m in range(pos.shape[0])]
+        bonded = jax.jit(jax.vmap(lambda s: bonded_rows(s.neighbors, s.history.bond)))(states)
+        tables = [builder.allocate(jnp.asarray(pos[m]), extra_capacity=self.extra_capacity,
+                                   bonded=bonded[m]) for m in range(pos.shape[0])]
         best = builder.rebuild(jnp.asarray(pos[0]), _with_capacity(tables[0], *_largest(tables)))
 
         def one(s):
@@ -395,8 +399,10 @@ def _with_capacity(table, k: int, kr: int, cap: int):
 
 
 def _rebuild_onto(builder, s, template):
-    """State ``s`` on a table with the capacities of ``template``, its history remapped."""
-    nbrs = builder.rebuild(s.position, template)
-    hist, _ = remap_table_history(s.neighbors, s.history, nbrs)
+    """State ``s`` on a table with the capacities of ``template``, its history remapped (a
+    bonded pair that finds no room sets ``BOND_LOST``)."""
+    nbrs = builder.rebuild(s.position, template, bonded_rows(s.neighbors, s.history.bond))
+    hist, err = remap_table_history(s.neighbors, s.history, nbrs)
     return s._replace(neighbors=nbrs, history=hist, displacement=jnp.zeros_like(s.displacement),
-                      criterion=jnp.zeros_like(s.criterion), band=builder.bands(s.position))
+                      criterion=jnp.zeros_like(s.criterion), band=builder.bands(s.position),
+                      error=(s.error | err).astype(jnp.int32))

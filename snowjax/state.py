@@ -109,7 +109,7 @@ class ErrorCode:
                   "through the ground row: time step too large or forces exploding"),
         NEIGHBOR_OVERFLOW: "neighbour-list or cell-list capacity overflow",
         STALE_NEIGHBORS: "displacement exceeded the neighbour skin between rebuilds",
-        BOND_LOST: "a bonded pair left the neighbour cutoff (bond would be dropped)",
+        BOND_LOST: "a bonded pair found no room in the rebuilt contact table (a full row)",
         CONTACT_LOST: "a touching pair was missing after a neighbour rebuild",
     }
 

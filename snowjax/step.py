@@ -25,7 +25,13 @@ from .neighbors import displacement_criterion
 from .params import Config, ParameterError
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
-from .table import TableBuilder, native_rebuild, remap_table_history, table_builder
+from .table import (
+    TableBuilder,
+    bonded_rows,
+    native_rebuild,
+    remap_table_history,
+    table_builder,
+)
 
 __all__ = ["Simulator", "simulator", "kinetic_energy", "needs_rebuild", "step_kernel"]
 
@@ -96,7 +102,8 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             nbrs, history, err = native_rebuild(builder, state.position, state.neighbors,
                                                 state.history)
         else:
-            nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors)
+            nbrs = builder.rebuild(jax.lax.stop_gradient(state.position), state.neighbors,
+                                   bonded_rows(state.neighbors, state.history.bond))
             history, err = remap_table_history(state.neighbors, state.history, nbrs,
                                                touching_old)
         err = err | jnp.where(nbrs.did_buffer_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0)

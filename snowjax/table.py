@@ -2,7 +2,9 @@
 
 Row i (one per disk up to the last flowing one) lists in K slots the disks j it owns among
 those with d_ij < r_i + r_j + skin at the last build (index N = empty): its neighbours on the
-right (minimum image; ties: above). Ground-ground pairs are never listed. A pair's history
+right (minimum image; ties: above). Ground-ground pairs are never listed. A pair bonded in the
+table being rebuilt stays listed whatever its distance: a strong, compliant bond can stretch
+beyond the skin before it breaks (docs/MODEL.md §8). A pair's history
 lives in its one slot; the reverse index lists, for each row, the slots owned by its other
 neighbours, so the step gathers the non-owner's share instead of a scatter-add. A rebuild
 carries the history over by pair identity; :mod:`snowjax.neighbors` decides when. The build
@@ -24,7 +26,7 @@ from .params import Config
 from .state import ContactHistory, ErrorCode
 
 __all__ = ["ContactTable", "TableBuilder", "table_builder", "remap_table_history",
-           "native_rebuild", "MIN_ROW_CAPACITY"]
+           "native_rebuild", "bonded_rows", "bonded_rows_of_pairs", "MIN_ROW_CAPACITY"]
 
 MIN_ROW_CAPACITY = 3
 """Fewest slots per row (owned and reverse) on allocation: a dilute start may cluster later."""
@@ -104,23 +106,55 @@ class TableBuilder:
         b = jnp.floor((position[:, 1] + self.y_offset) / self.band_height).astype(jnp.int32)
         return jnp.clip(b, 0, self.n_bands - 1)
 
-    def allocate(self, position, extra_capacity: int = 0) -> ContactTable:
+    def allocate(self, position, extra_capacity: int = 0, bonded=None) -> ContactTable:
         """A table for ``position`` (host), sized from its fullest cell and rows plus head room
         (``Config.row_headroom`` slots, ``Config.capacity_multiplier`` for cells); each
         ``extra_capacity`` adds one slot to both row kinds and one place to the cells.
+        ``bonded``: as for :meth:`rebuild`.
         """
         position = jnp.asarray(position)
-        cells, owned, reverse = (int(x) for x in _counts(self, position))
+        cells, owned, reverse = (int(x) for x in _counts(self, position, bonded))
         cfg = self.config
         cap = int(math.ceil(cells * cfg.capacity_multiplier)) + 1 + extra_capacity
         k = max(owned + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
         kr = max(reverse + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
-        return _build(self, position, k, kr, cap)
+        return _build(self, position, k, kr, cap, bonded)
 
-    def rebuild(self, position, table: ContactTable) -> ContactTable:
-        """A table for ``position`` with the capacities of ``table`` (jit-able)."""
+    def rebuild(self, position, table: ContactTable, bonded=None) -> ContactTable:
+        """A table for ``position`` with the capacities of ``table`` (jit-able).
+
+        ``bonded``: [E, R] int32, for each row disks that stay listed whatever their distance
+        (N = none): the bonded pairs, from :func:`bonded_rows` or :func:`bonded_rows_of_pairs`.
+        """
         return _build(self, position, table.row_capacity, table.reverse_capacity,
-                      table.cell_capacity)
+                      table.cell_capacity, bonded)
+
+
+def bonded_rows(table: ContactTable, bond):
+    """[K + Kr, R] the disks bonded to each row of ``table`` (``bond`` [K, R], its slots'
+    bond states; N = none), through its owned slots and its reverse index (jit-able)."""
+    n = table.n_total
+    r = table.nbr.shape[-1]
+    owned = jnp.where((table.nbr < n) & (bond > 0), table.nbr, n)
+    owner = table.rev_row
+    held = bond[table.rev_slot, jnp.clip(owner, 0, r - 1)] > 0
+    return jnp.concatenate([owned, jnp.where((owner < n) & held, owner, n)]).astype(jnp.int32)
+
+
+def bonded_rows_of_pairs(pairs, bond, n_rows: int, n_total: int) -> np.ndarray:
+    """[E, R] the disks bonded to each of ``n_rows`` rows (N = none; E >= 1), from a pair list
+    ``pairs`` [2, C] (N = empty slot) and its slots' bond states ``bond`` [C] (host)."""
+    pairs, bond = np.asarray(pairs), np.asarray(bond)
+    ok = (pairs[0] < n_total) & (pairs[1] < n_total) & (bond > 0)
+    rows: list[list[int]] = [[] for _ in range(n_rows)]
+    for i, j in zip(pairs[0][ok], pairs[1][ok], strict=True):
+        for a, b in ((int(i), int(j)), (int(j), int(i))):
+            if a < n_rows:
+                rows[a].append(b)
+    out = np.full((max([1] + [len(x) for x in rows]), n_rows), n_total, np.int32)
+    for a, row in enumerate(rows):
+        out[:len(row), a] = row
+    return out
 
 
 def table_builder(config: Config, radius, mass, mobile) -> TableBuilder:
@@ -165,9 +199,10 @@ def _candidates(b: TableBuilder, position, cap: int):
     return jnp.stack(cand), jnp.max(count) > cap, jnp.max(count)
 
 
-def _classify(b: TableBuilder, position, cand):
+def _classify(b: TableBuilder, position, cand, forced=None):
     """([M, R] owned, [M, R] reverse): neighbours (per-pair cutoff, no ground pairs) that row i
-    owns, and those owned by the other end."""
+    owns, and those owned by the other end. ``forced`` [M, R] bool: candidates listed beyond
+    the cutoff too (a bonded pair's second entry, so each is listed once)."""
     n, r = b.n_total, b.n_rows
     cfg = b.config
     radius = jnp.asarray(b.radius, position.dtype)
@@ -179,16 +214,28 @@ def _classify(b: TableBuilder, position, cand):
     dy = y[cj] - y[None, :r]
     reach = radius[None, :r] + radius[cj] + cfg.skin
     row = jnp.arange(r)[None, :]
-    ok = ((cand < n) & (cand != row) & (dx * dx + dy * dy < reach * reach)
-          & (mobile[None, :r] | mobile[cj]))
+    near = dx * dx + dy * dy < reach * reach
+    if forced is not None:
+        near = near ^ forced  # a forced entry counts only where the cell entry does not
+    ok = (cand < n) & (cand != row) & near & (mobile[None, :r] | mobile[cj])
     owns = (cand >= r) | (dx > 0) | ((dx == 0) & (dy > 0))  # d_ji = -d_ij exactly
     return ok & owns, ok & ~owns
 
 
+def _with_bonded(b: TableBuilder, cand, bonded):
+    """The candidates [M, R] with the rows' bonded disks appended, and which are appended."""
+    if bonded is None:
+        return cand, None
+    bonded = jnp.asarray(bonded, cand.dtype)
+    forced = jnp.concatenate([jnp.zeros(cand.shape, bool), bonded < b.n_total])
+    return jnp.concatenate([cand, bonded]), forced
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def _counts(b: TableBuilder, position):
+def _counts(b: TableBuilder, position, bonded=None):
     cand, _, cells = _candidates(b, position, 16)  # generous: exact counts on the host
-    owned, reverse = _classify(b, position, cand)
+    cand, forced = _with_bonded(b, cand, bonded)
+    owned, reverse = _classify(b, position, cand, forced)
     if not b.n_rows:
         return cells, 0, 0
     return cells, jnp.max(jnp.sum(owned, axis=0)), jnp.max(jnp.sum(reverse, axis=0))
@@ -209,11 +256,12 @@ def _smallest(cand, keep, k: int, n: int):
     return jnp.stack(out).astype(jnp.int32), jnp.max(jnp.sum(keep, axis=0)) > k
 
 
-def _build(b: TableBuilder, position, k: int, kr: int, cap: int) -> ContactTable:
+def _build(b: TableBuilder, position, k: int, kr: int, cap: int, bonded=None) -> ContactTable:
     n, r = b.n_total, b.n_rows
     position = jax.lax.stop_gradient(position)
     cand, cell_over, _ = _candidates(b, position, cap)
-    owned, reverse = _classify(b, position, cand)
+    cand, forced = _with_bonded(b, cand, bonded)
+    owned, reverse = _classify(b, position, cand, forced)
     nbr, own_over = _smallest(cand, owned, k, n)  # [K, R]
     rev_row, rev_over = _smallest(cand, reverse, kr, n)  # [Kr, R]: the owners
     # the slot of row i in its owner's row

@@ -201,10 +201,11 @@ def test_a_failed_build_falls_back_to_xla_with_a_warning(monkeypatch):
 def test_the_native_rebuild_equals_the_xla_build_and_remap_bit_for_bit(length, dtype):
     # Random disks in a box (the build does not care about overlaps), random bonds, then
     # moves of up to three skins and a squeeze, so that pairs enter, leave and change owner,
-    # bonded pairs are lost and rows overflow: every table field, the carried history and the
-    # error bits must be those of TableBuilder.rebuild + remap_table_history exactly.
+    # bonded pairs stay listed beyond the cutoff, rows overflow and bonded pairs are lost: every
+    # table field, the carried history and the error bits must be those of
+    # TableBuilder.rebuild + remap_table_history exactly.
     from snowjax.system import make_system
-    from snowjax.table import native_rebuild, remap_table_history
+    from snowjax.table import bonded_rows, native_rebuild, remap_table_history
 
     rng = np.random.default_rng(7)
     cfg = Config(length=length, height=0.6, dtype=dtype)
@@ -226,9 +227,9 @@ def test_the_native_rebuild_equals_the_xla_build_and_remap_bit_for_bit(length, d
     st = st._replace(history=history)
     b = sim.builder
     xla = jax.jit(lambda s: (lambda t: (t, *remap_table_history(s.neighbors, s.history, t)))(
-        b.rebuild(s.position, s.neighbors)))
+        b.rebuild(s.position, s.neighbors, bonded_rows(s.neighbors, s.history.bond))))
     nat = jax.jit(lambda s: native_rebuild(b, s.position, s.neighbors, s.history))
-    lost = overflow = 0
+    lost = overflow = far = 0
     squeeze = jnp.asarray(np.where(np.arange(radius.size)[:, None] < n_flow, [1.0, 0.3], 1.0),
                           dt)
     for scale in (0.0, 0.01, 0.03, 0.07, None):  # None: squeezed, so that rows overflow
@@ -244,7 +245,14 @@ def test_the_native_rebuild_equals_the_xla_build_and_remap_bit_for_bit(length, d
         assert int(ea) == int(eb)
         lost += int(ea) == ErrorCode.BOND_LOST
         overflow += bool(ta.did_buffer_overflow)
-    assert lost >= 1 and overflow >= 1  # both outcomes were exercised
+        nbr, p = np.asarray(ta.nbr), np.asarray(s.position, float)
+        i = np.broadcast_to(np.arange(nbr.shape[1]), nbr.shape)[nbr < radius.size]
+        j = nbr[nbr < radius.size]
+        dx = p[j, 0] - p[i, 0]
+        dx -= length * np.round(dx / length)
+        gap = np.hypot(dx, p[j, 1] - p[i, 1]) - radius[i] - radius[j]
+        far += int(np.sum(gap > cfg.skin * (1 + 1e-6)))
+    assert lost >= 1 and overflow >= 1 and far >= 1  # every outcome was exercised
 
 
 @pytest.mark.parametrize("threads", ["1", "2", "5"])

@@ -143,24 +143,84 @@ def test_forces_on_both_ends_cancel_exactly(both_runs):
     assert np.all(np.abs(total) <= 1e-14 * scale), (total, scale)
 
 
-def test_a_bonded_pair_that_leaves_the_table_is_flagged_not_dropped():
+def test_a_bonded_pair_stays_listed_whatever_its_distance():
+    """A rebuild keeps a bonded pair that has moved out of the cutoff, with its history; an
+    unbonded pair that leaves is dropped without an error."""
     from snowjax.setup import bond_all_contacts
-    from snowjax.state import ErrorCode
 
     cfg = Config(length=1.6, height=0.6, dtype="float64", dt=5e-5)
     system = make_system([0.04, 0.04, 0.04], [True, True, True], cfg)
     sim = simulator(system, cfg, ExactRule())
     pos = np.array([[0.5, 0.3], [0.579, 0.3], [1.2, 0.3]])  # 0 and 1 touch, 2 is far away
     st = bond_all_contacts(sim.init_fn(pos, np.zeros((3, 2))), system, cfg.length)
+    st = st._replace(history=st.history._replace(bond_normal=st.history.bond * -3.0,
+                                                 bond_moment=st.history.bond * 0.25))
     assert float(jnp.sum(st.pair_history.bond)) == 1.0
-    kept = sim.rebuild_fn(st)  # nothing moved: the bond is carried over
-    assert int(kept.error) == 0 and float(jnp.sum(kept.pair_history.bond)) == 1.0
     apart = st._replace(position=st.position.at[1, 0].set(1.0))  # 0.5 m apart
-    broken = sim.rebuild_fn(apart)
-    assert int(broken.error) & ErrorCode.BOND_LOST
-    # an unbonded pair that leaves is no error
-    plain = sim.init_fn(pos, np.zeros((3, 2)))
-    assert int(sim.rebuild_fn(plain._replace(position=apart.position)).error) == 0
+    for moved in (st, apart):
+        kept = sim.rebuild_fn(moved)
+        assert int(kept.error) == 0
+        for name in ("bond", "bond_normal", "bond_moment"):
+            assert float(jnp.sum(getattr(kept.pair_history, name))) == float(
+                jnp.sum(getattr(st.pair_history, name))), name
+        ti, tj = np.asarray(kept.pairs)
+        assert {(int(a), int(b)) for a, b in zip(ti, tj, strict=True) if a < 3} == {(0, 1)}
+    plain = sim.init_fn(pos, np.zeros((3, 2)))  # no bond: the pair that leaves is dropped
+    gone = sim.rebuild_fn(plain._replace(position=apart.position))
+    assert int(gone.error) == 0 and int(np.sum(np.asarray(gone.pairs)[0] < 3)) == 0
+
+
+@pytest.mark.parametrize("kernel", ["xla", "native"])
+def test_a_bond_stretched_beyond_the_skin_breaks_at_its_strength(kernel):
+    """Two bonded disks fly apart head-on (no gravity, no damping) and only the bond holds
+    them. Its strength is reached at a stretch of 2.5 skins, beyond the cell search's reach:
+    the run must rebuild with the pair still listed, break the bond in the step whose tension
+    reaches sigma_b, conserve momentum, and leave the disks at the speed that energy
+    conservation gives (v'^2 = v^2 - k s_b^2 / mu)."""
+    from snowjax import native
+    from snowjax.setup import bond_all_contacts
+
+    if kernel == "native" and not native.available():
+        pytest.skip(f"native kernels unavailable: {native.build_error()}")
+    cfg = Config(length=1.6, height=0.6, dtype="float64", dt=2e-5, step_kernel=kernel)
+    r, overlap = 0.04, 1e-9
+    system = make_system([r, r], [True, True], cfg)
+    sim = simulator(system, cfg, ExactRule())
+    k = 1.0e6  # kb_n A_b = E_b / (2 r) * 2 r [N/m] at the default E_b = 1 MPa
+    s_b = 2.5 * cfg.skin
+    sigma_b = k * s_b / (2 * r)
+    params = Params(gravity=0.0, bond_force=1e12, bond_strength=sigma_b, damping_normal=0.0,
+                    damping_shear=0.0).astype(F64)
+    assert float(params.bond_youngs_modulus) == k
+    mu = 0.5 * float(system.mass[0])
+    v = 1.4 * s_b * np.sqrt(k / mu)  # the undamped amplitude would be 1.4 s_b
+    pos = np.array([[0.8 - r + overlap / 2, 0.3], [0.8 + r - overlap / 2, 0.3]])
+    vel = np.array([[-v / 2, 0.0], [v / 2, 0.0]])
+    st = bond_all_contacts(sim.init_fn(pos, vel), system, cfg.length)
+    step = jax.jit(lambda s: sim.step_fn(s, params))
+    gaps, bonds, rebuilds = [], [], []
+    for _ in range(4000):
+        st = step(st)
+        assert int(st.error) == 0
+        d = float(st.position[1, 0] - st.position[0, 0])
+        gaps.append(d - 2 * r)
+        bonds.append(float(jnp.sum(st.pair_history.bond)))
+        rebuilds.append(int(st.rebuilds))
+        if bonds[-1] == 0.0 and gaps[-1] > 3 * s_b:
+            break
+    gaps, bonds = np.array(gaps), np.array(bonds)
+    b = int(np.argmax(bonds == 0.0))  # the step that broke it
+    assert b > 0 and bonds[:b].min() == 1.0 and bonds[b:].max() == 0.0
+    assert gaps[b - 1] > 2 * cfg.skin and rebuilds[b - 1] >= 2  # listed beyond the skin
+    # tension k (gap + overlap) / A_b: below sigma_b before the break, reached in its step
+    # (the stretch of a step is known to one step's motion, v dt)
+    assert k * (gaps[b - 1] + overlap) < sigma_b * 2 * r
+    assert abs(gaps[b] + overlap - s_b) <= v * cfg.dt
+    after = float(st.velocity[1, 0] - st.velocity[0, 0])
+    expect = np.sqrt(v**2 - k * s_b**2 / mu)
+    assert after == pytest.approx(expect, rel=0.01)
+    p = np.asarray(st.velocity[:, 0]) * np.asarray(system.mass)
+    assert abs(p.sum()) <= 1e-12 * abs(p).sum()
 
 
 def test_the_bucketed_grid_gives_the_exact_grids_profiles_and_compiles_once_per_bucket(

@@ -1,6 +1,9 @@
 // The contact table's rebuild as one XLA FFI custom call (CPU): a cell list, the owned and
 // reverse slots of every row, and where each new slot's history sits in the old table.
 //
+// A pair bonded in the old table stays listed whatever its distance (its second entry, taken
+// only beyond the cutoff, where the cell search does not list it).
+//
 // The same table as snowjax.table._build, bit for bit (it only compares and copies values;
 // the cell indices and distances are computed in the order that _build computes them), and
 // the same slot-to-slot map as snowjax.table.remap_table_history. tests/test_native.py
@@ -89,7 +92,27 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   offsets.erase(std::unique(offsets.begin(), offsets.end()), offsets.end());
   // --- owned and reverse slots of every row (branch-free appends: the distance test is
   // a coin flip that a branch would mispredict)
-  const int64_t most = int64_t(offsets.size()) * 3 * cap;
+  // the disks bonded to each row in the old table (each pair has one owned slot there)
+  std::vector<int32_t> bonded_start(R + 1, 0), bonded;
+  for (int pass = 0; pass < 2; ++pass) {
+    std::vector<int32_t> next(bonded_start.begin(), bonded_start.end() - 1);
+    if (pass == 1) bonded.resize(bonded_start[R]);
+    for (int64_t s = 0; s < Ko * R; ++s) {
+      const int32_t i = int32_t(s % R), j = old_nbr[s];
+      if (j >= n32 || j < 0 || !(old_bond[s] > T(0))) continue;
+      for (const auto& [a, b] : {std::pair{i, j}, std::pair{j, i}}) {
+        if (a >= r32) continue;
+        if (pass == 0) ++bonded_start[a + 1];
+        else bonded[next[a]++] = b;
+      }
+    }
+    if (pass == 0)
+      for (int64_t a = 0; a < R; ++a) bonded_start[a + 1] += bonded_start[a];
+  }
+  int32_t most_bonded = 0;
+  for (int64_t a = 0; a < R; ++a)
+    most_bonded = std::max(most_bonded, bonded_start[a + 1] - bonded_start[a]);
+  const int64_t most = int64_t(offsets.size()) * 3 * cap + most_bonded;
   std::vector<int32_t> owned(most + 1), reverse(most + 1);
   const T quarter_L = T(0.25) * L;  // below it, dx - L round(dx / L) is dx exactly
   for (int32_t i = 0; i < r32; ++i) {
@@ -128,6 +151,20 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
         n_own += ok & owns;
         n_rev += ok & !owns;
       }
+    }
+    for (int32_t q = bonded_start[i]; q < bonded_start[i + 1]; ++q) {  // beyond the cutoff
+      const int32_t j = bonded[q];
+      T ddx = pos[2 * j] - xi;
+      if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
+      const T ddy = pos[2 * j + 1] - yi;
+      const T reach = (ri + rad[j]) + skin;
+      const bool ok = (j != i) & (mob_i | (mobile[j] != 0)) &
+                      !(ddx * ddx + ddy * ddy < reach * reach);
+      const bool owns = (j >= r32) | (ddx > T(0)) | ((ddx == T(0)) & (ddy > T(0)));
+      owned[n_own] = j;
+      reverse[n_rev] = j;
+      n_own += ok & owns;
+      n_rev += ok & !owns;
     }
     fill_row(owned.data(), n_own, K, R, i, n32, nbr, &over);
     fill_row(reverse.data(), n_rev, Kr, R, i, n32, rev_row, &over);
