@@ -20,7 +20,7 @@ from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.estimators import minimum_location, quadratic_fit
 
 __all__ = ["location_covariance", "partial_uncertainties", "prior_variance", "physical_std",
-           "physical_interval", "effective_points", "PARTIAL_DOC", "ETA_BOUNDS"]
+           "physical_interval", "effective_points", "ar1_points", "PARTIAL_DOC", "ETA_BOUNDS"]
 
 PARAMETERS = ("eta_a", "eta_f", "mu_g")
 ETA_BOUNDS = (0.01, 100.0)
@@ -30,14 +30,16 @@ ETA_BOUNDS = (0.01, 100.0)
 def effective_points(z) -> tuple[float, float]:
     """(K_eff, rho): how many independent points K residuals hold when neighbours correlate.
 
-    ``z``: [K] normalised residuals (residual / sigma) in height order. rho is their lag-1
-    autocorrelation (0 where negative or undefined); K_eff = K (1 - rho) / (1 + rho), the
-    effective sample size of an AR(1) sequence, at least 1 (Bretherton et al. 1999, J. Climate
-    12, Eq. 31). ``docs/INVERSION.md`` says why the fit's Fisher information uses it.
+    ``z``: [K] normalised residuals (residual / sigma) in height order. rho is their sample
+    lag-1 autocorrelation. It is biased low by about (1 + 4 rho) / K in short sequences
+    (Kendall 1954), so K_eff uses rho_c = (K rho + 1) / (K - 4) in [0, 1] (for K > 4) and is the
+    variance-of-the-mean count of K AR(1) points at rho_c, K / (1 + 2 sum_k (1 - k/K) rho_c^k),
+    at least 1 (Bretherton et al. 1999, J. Climate 12, Eq. 30). ``docs/INVERSION.md`` says why
+    the fit's Fisher information uses it and how adequate it is.
 
     Example::
 
-        effective_points(np.sin(np.linspace(0, 3, 40)))   # smooth: 2.3 points, not 40
+        effective_points(np.sin(np.linspace(0, 3, 40)))   # smooth: 1 point, not 40
     """
     z = np.asarray(z, float)
     z = z[np.isfinite(z)]
@@ -46,9 +48,18 @@ def effective_points(z) -> tuple[float, float]:
         return float(max(k, 1)), 0.0
     c = z - z.mean()
     den = float(c @ c)
-    rho = float(c[:-1] @ c[1:]) / den if den > 0 else 0.0
-    rho = min(max(rho, 0.0), 1.0)
-    return float(max(1.0, k * (1.0 - rho) / (1.0 + rho))), rho
+    if not den > 0:  # no spread: no correlation to measure
+        return float(k), 0.0
+    rho = float(c[:-1] @ c[1:]) / den
+    rho_c = (k * rho + 1.0) / (k - 4.0) if k > 4 else rho
+    return ar1_points(min(max(rho_c, 0.0), 1.0), k), rho
+
+
+def ar1_points(rho: float, k: int) -> float:
+    """K / (1 + 2 sum_{j<K} (1 - j/K) rho^j): the K for which the mean of ``k`` AR(1) points
+    of lag-1 correlation ``rho`` [0, 1] has variance 1 / K (at least 1)."""
+    lag = np.arange(1, k)
+    return float(max(1.0, k / (1.0 + 2.0 * np.sum((1.0 - lag / k) * rho**lag))))
 
 
 def location_covariance(d, loss):

@@ -234,6 +234,30 @@ def test_effective_points_are_the_independent_information_of_correlated_residual
     assert effective_points([1.0, -1.0])[0] == 2.0 and effective_points(np.ones(10))[0] == 10.0
 
 
+@pytest.mark.parametrize("k", [18, 35])
+@pytest.mark.parametrize("rho", [0.3, 0.6, 0.8])
+def test_effective_points_of_a_short_profile_are_not_inflated_by_the_lag1_bias(k, rho):
+    """A profile has 18-35 points. There the sample lag-1 correlation is biased low by about
+    (1 + 4 rho) / K, and K_eff computed from it overstated the information of AR(1) residuals
+    by 1.1-2.2 times (median 7.2 points for 5.0 at K 18, rho 0.6). The median K_eff must be
+    the variance-of-the-mean count within 12 %, and K_eff x var(mean) must stay near 1."""
+    from inversion.uncertainty import ar1_points, effective_points
+
+    rng = np.random.default_rng(k + int(10 * rho))
+    m = 4000
+    z = np.empty((m, k))
+    z[:, 0] = rng.standard_normal(m)
+    for i in range(1, k):
+        z[:, i] = rho * z[:, i - 1] + math.sqrt(1 - rho**2) * rng.standard_normal(m)
+    exact = k / (1 + 2 * sum((1 - j / k) * rho**j for j in range(1, k)))
+    assert ar1_points(rho, k) == pytest.approx(exact, rel=1e-12)
+    k_eff = np.array([effective_points(r)[0] for r in z])
+    assert np.median(k_eff) == pytest.approx(exact, rel=0.12)
+    # the information a Fisher matrix built on K_eff claims, over the truth: 1 when unbiased
+    # (its spread at K 18, rho 0.8 keeps the mean above the median: 1.4 there)
+    assert 0.85 < np.var(z.mean(1)) * np.mean(k_eff) < 1.45
+
+
 def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
     """u ~ N(m, s^2) per coordinate. eta = e^u is log-normal: std e^m e^{s^2/2} sqrt(e^{s^2}
     - 1). As s -> 0 both figures tend to the delta method. The logit-normal mu_g, the
