@@ -339,7 +339,7 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
                                              if np.isfinite(spread[k]) else 0.0)))
     ds.attrs["misfit_matches_data"] = int(matches)
     ds.attrs["data_points"] = int(ev.n_data)
-    ds.attrs["effective_data_points"] = k_eff  # the Fisher's K: K (1 - rho) / (1 + rho)
+    ds.attrs["effective_data_points"] = k_eff  # the Fisher's K (uncertainty.effective_points)
     ds.attrs["residual_lag1_correlation"] = rho
     partial = partial_uncertainties(ds, lo_hi, spec.eta_bounds)
     for name, doc in PARTIAL_DOC.items():
