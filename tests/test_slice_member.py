@@ -1,0 +1,30 @@
+"""benchmarks/slice_member.py refuses bad options with what is allowed (its runs are
+full-size: docs/RESULTS.md, session 26)."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def member():
+    spec = importlib.util.spec_from_file_location("slice_member",
+                                                  ROOT / "benchmarks" / "slice_member.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seconds", "0"], "--seconds must be > 0"),
+    (["--mode", "3"], "--mode must be in 0..2"),
+])
+def test_bad_options_are_refused(member, capsys, args, message):
+    with pytest.raises(SystemExit) as e:
+        member.main([str(ROOT / "docs" / "fits" / "front_full.nc"), "--warm-from", "x.nc",
+                     *args])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
