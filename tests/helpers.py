@@ -76,3 +76,15 @@ def make_sim(radii, mobile, cfg, rule=ExactRule()):
 def run_steps(sim, state, params, n):
     f = jax.jit(lambda s: jax.lax.fori_loop(0, n, lambda k, s: sim.step_fn(s, params), s))
     return f(state)
+
+
+def load_benchmark(name: str):
+    """The module ``benchmarks/<name>.py`` (benchmarks are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,6 +1,5 @@
 """benchmarks/identifiability.py: its options reach the map it writes, bad ones are refused."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -8,16 +7,14 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from .helpers import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def ident():
-    spec = importlib.util.spec_from_file_location("identifiability",
-                                                  ROOT / "benchmarks" / "identifiability.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("identifiability")
 
 
 def test_a_quick_map_runs_the_given_protocol_on_the_grid_it_states(ident, tmp_path, capsys):

@@ -1,21 +1,18 @@
 """benchmarks/slice_member.py refuses bad options with what is allowed (its runs are
 full-size: docs/RESULTS.md, session 26)."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+
+from .helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def member():
-    spec = importlib.util.spec_from_file_location("slice_member",
-                                                  ROOT / "benchmarks" / "slice_member.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("slice_member")
 
 
 @pytest.mark.parametrize("args, message", [
