@@ -26,7 +26,14 @@ from inversion.coordinates import jacobian_diag, to_physical
 from inversion.directions import constrained_directions, slice_bounds
 from inversion.estimators import quadratic_hessian
 from inversion.misfit import misfit_terms, simulated_profile
-from inversion.slices import FAR_OFFSETS, open_sides, side_ends, slice_members, sliced_eigenvalues
+from inversion.slices import (
+    FAR_OFFSETS,
+    open_sides,
+    side_ends,
+    side_reach,
+    slice_members,
+    sliced_eigenvalues,
+)
 from inversion.uncertainty import (
     PARAMETERS,
     PARTIAL_DOC,
@@ -164,18 +171,22 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
     s_members, s_mode, s_delta = slice_members(u_best, v_u, w_claim, eta_bounds=spec.eta_bounds)
     s_loss = run(s_members, s_delta)
     s_rise = k_eff * (s_loss - s_loss[0])  # each batch's rise from its own u*
-    if far := open_sides(s_mode, s_delta, s_rise):  # measured further out, not extrapolated
-        f_members, f_mode, f_delta = slice_members(u_best, v_u, w_claim,
-                                                   eta_bounds=spec.eta_bounds,
-                                                   offsets=FAR_OFFSETS, sides=far)
+    far = open_sides(s_mode, s_delta, s_rise)  # measured further out, not extrapolated
+    f_members, f_mode, f_delta = slice_members(
+        u_best, v_u, w_claim, eta_bounds=spec.eta_bounds, offsets=FAR_OFFSETS, sides=far,
+        beyond=side_reach(s_mode, s_delta, w_claim.size))
+    further = {(int(k), float(np.sign(d))) for k, d in zip(f_mode[1:], f_delta[1:], strict=True)}
+    if further:  # a side the box stops at its first batch's reach gets no second one
         f_loss = run(f_members, f_delta)
         s_mode, s_delta = np.concatenate([s_mode, f_mode]), np.concatenate([s_delta, f_delta])
         s_loss = np.concatenate([s_loss, f_loss])
         s_rise = np.concatenate([s_rise, k_eff * (f_loss - f_loss[0])])
     w_sliced, s_width, s_ends = sliced_eigenvalues(w_claim, s_mode, s_delta, s_rise)
     s_ends1 = side_ends(s_mode, s_delta, s_rise, w_claim.size, level=1.0)  # 68 %
-    log(f"direction slices ({s_loss.size} members, {len(far)} side(s) also at "
-        f"{', '.join(f'{o:g}' for o in FAR_OFFSETS)} Fisher stds): " + "; ".join(
+    stopped = len(far) - len(further)
+    at_box = f"; {stopped} at the prior box's edge" if stopped else ""
+    log(f"direction slices ({s_loss.size} members, {len(further)} side(s) also at "
+        f"{', '.join(f'{o:g}' for o in FAR_OFFSETS)} Fisher stds{at_box}): " + "; ".join(
             f"mode {k}: Fisher std {1 / math.sqrt(w_f[k]):.2g}, slice std {s_width[k]:.2g} "
             f"(2-sigma ends -{s_ends[k, 0]:.2g} / +{s_ends[k, 1]:.2g}, 1-sigma ends "
             f"-{s_ends1[k, 0]:.2g} / +{s_ends1[k, 1]:.2g})"

@@ -39,7 +39,8 @@ LEVEL = 4.0
 """The rise of -2 ln L at the 2-sigma end of a Gaussian likelihood's interval."""
 
 
-def slice_members(u_best, v, w, eta_bounds=None, offsets=SLICE_OFFSETS, sides=None):
+def slice_members(u_best, v, w, eta_bounds=None, offsets=SLICE_OFFSETS, sides=None,
+                  beyond=None):
     """(members [M, 3], mode [M], delta [M]): u* first (mode -1, delta 0), then u* + delta c_k
     for each mode k with w_k > 0 and each delta in -+ offsets x 1 / sqrt(w_k), |delta| cut
     where ln eta_a or ln eta_f would leave ``eta_bounds`` (the prior box; None: no cut; a
@@ -47,7 +48,9 @@ def slice_members(u_best, v, w, eta_bounds=None, offsets=SLICE_OFFSETS, sides=No
 
     ``u_best``: [3] u* (inside the box); ``v``: [3, m] eigenvectors (columns) in u; ``w``: [m]
     eigenvalues (NaN or <= 0: not claimed, not sliced); ``sides``: the (mode, sign) pairs to
-    slice (None: both sides of every claimed mode)."""
+    slice (None: both sides of every claimed mode); ``beyond``: [m, 2] the |delta| each
+    (- side, + side) has already been sliced to (:func:`side_reach`): only points further out
+    are made (None: all). A side that the box stops at its old reach gets no member."""
     u_best = np.asarray(u_best, float)
     v, w = np.asarray(v, float), np.asarray(w, float)
     rows, mode, delta = [u_best], [-1], [0.0]
@@ -70,11 +73,11 @@ def slice_members(u_best, v, w, eta_bounds=None, offsets=SLICE_OFFSETS, sides=No
                         reach = min(reach, (hi - u_best[j]) / step)
                     elif step < -1e-12:
                         reach = min(reach, (lo - u_best[j]) / step)
-            last = 0.0
+            last = 0.0 if beyond is None else float(beyond[k][int(sign > 0)]) * (1 + 1e-9)
             for o in offsets:
                 t = min(o * s, max(reach, 0.0))
                 if t <= last:
-                    continue  # the box's edge, already sliced
+                    continue  # the box's edge, or a point already sliced
                 last = t
                 rows.append(u_best + sign * t * c)
                 mode.append(k)

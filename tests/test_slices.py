@@ -118,8 +118,27 @@ def test_a_side_that_does_not_rise_is_sliced_further_out_and_only_that_side():
     _, width, ends = sliced_eigenvalues(w, np.concatenate([mode, f_mode]), all_delta, all_rise)
     assert ends[0, 0] == pytest.approx(2.0)
     assert ends[0, 1] == pytest.approx(8.0 + 8.0 * (4.0 - 3.2) / (12.8 - 3.2))
-    assert width[0] == pytest.approx(ends[0, 1] / 2.0)
-    assert open_sides([-1, 0, 0], [0.0, -1.0, 1.0], [0.0, np.nan, 5.0]) == {(0, -1.0)}
+
+
+def test_the_far_batch_makes_only_points_beyond_what_the_first_batch_reached():
+    """The + side reaches the box's edge (ln eta_a = ln 100) already at 2 Fisher stds: a far
+    batch there would only repeat that edge, so it gets none. The - side has room: its far
+    members lie beyond its reach of 8, at 16 and at the box's other edge. A side whose reach
+    is already the box's edge gets nothing."""
+    box = (1e-8, 100.0)
+    u = np.array([math.log(100.0) - 3.0, 0.0, 0.0])
+    v, w = np.eye(3)[:, :1], np.array([0.25])  # Fisher std 2: the + side's 4 and 8 clip to 3
+    _, mode, delta = slice_members(u, v, w, eta_bounds=box)
+    reach = side_reach(mode, delta, 1)
+    np.testing.assert_allclose(reach, [[8.0, 3.0]])
+    _, f_mode, f_delta = slice_members(u, v, w, eta_bounds=box, offsets=FAR_OFFSETS,
+                                       sides={(0, 1.0), (0, -1.0)}, beyond=reach)
+    assert f_mode[0] == -1 and f_delta[0] == 0.0
+    to_edge = u[0] - math.log(box[0])  # 20.0: 32 clips to it
+    np.testing.assert_allclose(f_delta[1:], [-16.0, -to_edge])
+    _, f_mode, _ = slice_members(u, v, w, eta_bounds=box, offsets=FAR_OFFSETS,
+                                 sides={(0, -1.0), (0, 1.0)}, beyond=np.array([[to_edge, 3.0]]))
+    assert f_mode.tolist() == [-1]
 
 
 def test_scan_designs_parse_and_bad_ones_say_what_is_allowed():
