@@ -118,10 +118,23 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
   std::fill(total.begin(), total.begin() + n_bands, T(0));
   std::fill(count.begin(), count.begin() + n_bands, T(0));
   std::fill(any.begin(), any.begin() + n_bands, T(0));
-  for (int64_t d = 0; d < n; ++d) {
-    total[band[d]] += mob[d] != T(0) ? disp[2 * d] : T(0);
-    count[band[d]] += mob[d];
-    any[band[d]] += T(1);
+  // each band's sums in disk order, as a histogram would add them, but in registers while
+  // consecutive disks share a band (they mostly do: disks are numbered bottom up), so that
+  // the adds do not wait on a store to the same band's slot
+  if (n > 0) {
+    int32_t cur = band[0];
+    T t = T(0), c = T(0), k = T(0);
+    for (int64_t d = 0; d < n; ++d) {
+      const int32_t b = band[d];
+      if (b != cur) {
+        total[cur] = t, count[cur] = c, any[cur] = k;
+        cur = b, t = total[b], c = count[b], k = any[b];
+      }
+      t += mob[d] != T(0) ? disp[2 * d] : T(0);
+      c += mob[d];
+      k += T(1);
+    }
+    total[cur] = t, count[cur] = c, any[cur] = k;
   }
   for (int64_t b = 0; b < n_bands; ++b) total[b] = total[b] / (count[b] > T(1) ? count[b] : T(1));
   // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
@@ -132,7 +145,8 @@ T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32
 #pragma omp simd reduction(max : r2_mobile, r2_fixed)
   for (int64_t d = 0; d < n; ++d) {
     const bool m = mob[d] != T(0);
-    const T rx = (m ? disp[2 * d] : T(0)) - mean[band[d]], ry = m ? disp[2 * d + 1] : T(0);
+    const T dx = disp[2 * d], dy = disp[2 * d + 1];  // loaded unconditionally: it vectorises
+    const T rx = (m ? dx : T(0)) - mean[band[d]], ry = m ? dy : T(0);
     const T r2 = rx * rx + ry * ry;
     const T r2m = m ? r2 : T(0), r2f = m ? T(0) : r2;
     r2_mobile = r2m > r2_mobile ? r2m : r2_mobile;
