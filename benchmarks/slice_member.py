@@ -1,7 +1,7 @@
 """One member of a fit, run alone from a warm state until it fails: when, and which pair.
 
     python benchmarks/slice_member.py FIT.nc --warm-from WARM.nc [--mode 2] [--offset -3.34]
-        [--seconds 35]
+        [--seconds 35] [--rule exact] [--set dt=5e-5 ...]
 
 The member is the fit's best iterate u* (its best start's iterate of ``best_iteration``) moved
 ``--offset`` u along Fisher eigen-direction ``--mode`` (the file's ``fisher_eigenvectors``), as
@@ -11,12 +11,16 @@ the fit's direction slices place their members. It runs with the fit's base run 
 at most ``--seconds`` of flow. If a chunk sets an error bit, the chunk is replayed step by
 step to the failing step, and the pairs that explain the error are printed: for ``BOND_LOST``
 the bonded pairs missing from the rebuilt table (bond state, gap, stored loads), for
-``OVERLAP`` the pairs with the largest overlap ratio. Ends with one JSON line.
+``OVERLAP`` the pairs with the largest overlap ratio, with their normal approach speed in the
+step before. ``--rule`` and ``--set KEY=VALUE`` (a Config field, as ``snowjax reproduce
+--set``) change the member's run, to tell a time-step effect from the model's own. Ends with
+one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -37,11 +41,26 @@ def main(argv=None):
     ap.add_argument("--mode", type=int, default=2)
     ap.add_argument("--offset", type=float, default=0.0)
     ap.add_argument("--seconds", type=float, default=35.0)
+    ap.add_argument("--rule", choices=("exact", "smooth"), default=None,
+                    help="the bond rule (default: the fit's)")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                    help="a Config field for the member's run (repeatable), e.g. dt=5e-5")
     a = ap.parse_args(argv)
     if not a.seconds > 0:
         ap.error(f"--seconds must be > 0, got {a.seconds}")
+    from snowjax.readings import parse_settings
 
+    try:
+        cfg_changes, par_changes = parse_settings(a.settings)
+    except ValueError as e:
+        ap.error(str(e))
+    if par_changes:
+        ap.error(f"--set takes Config fields here, not params.*: {sorted(par_changes)}")
     import jax
+
+    if cfg_changes.get("dtype") == "float64":
+        jax.config.update("jax_enable_x64", True)  # before any JAX array
+
     import xarray as xr
 
     from inversion.coordinates import to_physical
@@ -58,6 +77,13 @@ def main(argv=None):
         u = (ds["u"].values[int(ds.attrs["best_iteration"]), int(ds.attrs["best_start"])]
              + a.offset * v[:, a.mode])
     theta = to_physical(u[None], tuple(fit_spec["mu_bounds"]))[0]
+    try:
+        spec = dataclasses.replace(spec, rule=a.rule or spec.rule,
+                                   config=spec.config.replace(**cfg_changes))
+    except (TypeError, ValueError) as e:
+        ap.error(f"--set: {e}")
+    if cfg_changes:
+        print(f"config changed: {cfg_changes}", flush=True)
     print(f"member: eta_a {theta[0]:.4g}, eta_f {theta[1]:.4g}, mu_g {theta[2]:.4g} "
           f"({spec.rule} rule, width {spec.width:g})", flush=True)
     eng = engine_for(spec)
@@ -96,7 +122,8 @@ def main(argv=None):
         d[..., 0] -= length * np.round(d[..., 0] / length)
         return np.hypot(d[..., 0], d[..., 1]) - rad[i] - rad[j]
 
-    record.update(error=int(np.asarray(new.error)[0]), time_s=float(fail.time))
+    record.update(error=int(np.asarray(new.error)[0]), time_s=float(fail.time),
+                  dt=float(eng.config.dt), rule=spec.rule)
     print(f"error {record['error']} ({describe_error(record['error'])}) at t = "
           f"{record['time_s']:.4f} s, {record['time_s'] - ws.time:.4f} s after the warm start")
     found = []
@@ -116,10 +143,16 @@ def main(argv=None):
         k, i, j = _pairs(fail.neighbors, n)
         ratio = -gap(fail.position, i, j) / np.minimum(rad[i], rad[j])
         for m in np.argsort(ratio)[::-1][:3]:
-            found.append(dict(pair=[int(i[m]), int(j[m])], overlap_ratio=float(ratio[m]),
+            ii, jj = int(i[m]), int(j[m])
+            d = one.position[ii] - one.position[jj]
+            d[0] -= length * np.round(d[0] / length)
+            # the speed at which the pair closed in the step before (> 0: approaching)
+            v_close = -float(np.dot(one.velocity[ii] - one.velocity[jj], d) / np.hypot(*d))
+            found.append(dict(pair=[ii, jj], overlap_ratio=float(ratio[m]),
                               bond=float(fail.history.bond[k[m], i[m]]),
                               bond_normal_N=float(fail.history.bond_normal[k[m], i[m]]),
-                              mobile=[bool(mobile[i[m]]), bool(mobile[j[m]])]))
+                              closing_m_s=v_close,
+                              mobile=[bool(mobile[ii]), bool(mobile[jj])]))
     for f in found:
         print("  " + ", ".join(f"{key} {val}" for key, val in f.items()))
     record["pairs"] = found

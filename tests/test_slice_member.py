@@ -18,6 +18,10 @@ def member():
 @pytest.mark.parametrize("args, message", [
     (["--seconds", "0"], "--seconds must be > 0"),
     (["--mode", "3"], "--mode must be in 0..2"),
+    (["--set", "dt"], "--set takes KEY=VALUE"),
+    (["--set", "params.kappa=1"], "Config fields here, not params.*"),
+    (["--set", "no_such_field=1"], "--set: "),
+    (["--rule", "soft"], "invalid choice: 'soft'"),
 ])
 def test_bad_options_are_refused(member, capsys, args, message):
     with pytest.raises(SystemExit) as e:
