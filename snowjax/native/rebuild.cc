@@ -97,15 +97,16 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   for (int pass = 0; pass < 2; ++pass) {
     std::vector<int32_t> next(bonded_start.begin(), bonded_start.end() - 1);
     if (pass == 1) bonded.resize(bonded_start[R]);
-    for (int64_t s = 0; s < Ko * R; ++s) {
-      const int32_t i = int32_t(s % R), j = old_nbr[s];
-      if (j >= n32 || j < 0 || !(old_bond[s] > T(0))) continue;
-      for (const auto& [a, b] : {std::pair{i, j}, std::pair{j, i}}) {
-        if (a >= r32) continue;
-        if (pass == 0) ++bonded_start[a + 1];
-        else bonded[next[a]++] = b;
+    for (int64_t s = 0; s < Ko * R; s += R)  // slot s + i is row i's (no division per slot)
+      for (int32_t i = 0; i < r32; ++i) {
+        const int32_t j = old_nbr[s + i];
+        if (j >= n32 || j < 0 || !(old_bond[s + i] > T(0))) continue;
+        for (const auto& [a, b] : {std::pair{i, j}, std::pair{j, i}}) {
+          if (a >= r32) continue;
+          if (pass == 0) ++bonded_start[a + 1];
+          else bonded[next[a]++] = b;
+        }
       }
-    }
     if (pass == 0)
       for (int64_t a = 0; a < R; ++a) bonded_start[a + 1] += bonded_start[a];
   }
@@ -117,19 +118,27 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   const T quarter_L = T(0.25) * L;  // below it, dx - L round(dx / L) is dx exactly
   for (int32_t i = 0; i < r32; ++i) {
     // the first cap disks of each neighbouring cell, as spans of the cell order, merged
-    // where they follow each other
+    // where they follow each other; in ascending cell order, so ascending first disk: rows
+    // of cells in y order, and each row's (at most 3) cells sorted by x
     std::pair<int32_t, int32_t> spans[9];
     int n_spans = 0;
+    int32_t xs[3];
+    const int n_x = int(offsets.size());
+    for (int q = 0; q < n_x; ++q) {  // (cx + offset) mod n_cx, both in [0, n_cx)
+      const int32_t x = cx[i] + offsets[q];
+      xs[q] = x >= n_cx ? x - n_cx : x;
+    }
+    for (int a = 1; a < n_x; ++a)
+      for (int b = a; b > 0 && xs[b - 1] > xs[b]; --b) std::swap(xs[b - 1], xs[b]);
     for (int32_t dy = -1; dy <= 1; ++dy) {
       const int32_t y = cy[i] + dy;
       if (y < 0 || y >= n_cy) continue;
-      for (int32_t dx : offsets) {
-        const int64_t c = int64_t(y) * n_cx + floor_mod(cx[i] + dx, n_cx);
+      for (int q = 0; q < n_x; ++q) {
+        const int64_t c = int64_t(y) * n_cx + xs[q];
         const int32_t first = start[c], size = std::min(start[c + 1] - first, cap);
         if (size > 0) spans[n_spans++] = {first, first + size};
       }
     }
-    std::sort(spans, spans + n_spans);
     int64_t n_own = 0, n_rev = 0;
     const T xi = pos[2 * i], yi = pos[2 * i + 1], ri = rad[i];
     const bool mob_i = mobile[i] != 0;
