@@ -117,9 +117,13 @@ def main(argv=None):
     rad, mobile = np.asarray(eng.system.radius), np.asarray(eng.system.mobile)
     length = eng.config.length
 
-    def gap(pos, i, j):
+    def separation(pos, i, j):  # pos[i] - pos[j], periodic in x
         d = pos[i] - pos[j]
         d[..., 0] -= length * np.round(d[..., 0] / length)
+        return d
+
+    def gap(pos, i, j):
+        d = separation(pos, i, j)
         return np.hypot(d[..., 0], d[..., 1]) - rad[i] - rad[j]
 
     record.update(error=int(np.asarray(new.error)[0]), time_s=float(fail.time),
@@ -144,8 +148,7 @@ def main(argv=None):
         ratio = -gap(fail.position, i, j) / np.minimum(rad[i], rad[j])
         for m in np.argsort(ratio)[::-1][:3]:
             ii, jj = int(i[m]), int(j[m])
-            d = one.position[ii] - one.position[jj]
-            d[0] -= length * np.round(d[0] / length)
+            d = separation(one.position, ii, jj)
             # the speed at which the pair closed in the step before (> 0: approaching)
             v_close = -float(np.dot(one.velocity[ii] - one.velocity[jj], d) / np.hypot(*d))
             found.append(dict(pair=[ii, jj], overlap_ratio=float(ratio[m]),
