@@ -29,6 +29,9 @@ __all__ = ["cache_dir", "entry_key", "load", "store", "enable_compilation_cache"
 COMPILATION_CACHE_BYTES = 2 * 1024**3
 """Bound of JAX's compilation cache (least recently used programs go first)."""
 
+CACHE_MIN_COMPILE_S = 0.1
+"""Programs that compile faster than this are recompiled each time rather than kept."""
+
 
 def cache_dir() -> Path | None:
     """The cache's folder, or None when ``SNOWJAX_CACHE_DIR`` is ``off`` (or empty)."""
@@ -85,8 +88,8 @@ def store(key: str, arrays: dict[str, np.ndarray]) -> None:
 
 
 def enable_compilation_cache() -> Path | None:
-    """Keep JAX's compiled programs (those that took >= 1 s to compile) in ``<cache>/jax``, so
-    that the next command reuses them; ``JAX_COMPILATION_CACHE_DIR``, when set, wins. Returns
+    """Keep JAX's compiled programs (those that took >= 0.1 s to compile) in ``<cache>/jax``,
+    so that the next command reuses them; ``JAX_COMPILATION_CACHE_DIR``, when set, wins. Returns
     the folder in use, or None when the cache is off.
 
     Example::
@@ -102,4 +105,7 @@ def enable_compilation_cache() -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(root / "jax"))
     jax.config.update("jax_compilation_cache_max_size", COMPILATION_CACHE_BYTES)
+    # the start-up's table builds and the fit's snapshot programs compile in 0.1-0.5 s each:
+    # JAX's default (1 s) would recompile them in every command
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     return root / "jax"

@@ -12,6 +12,8 @@ and why it is safe: docs/MODEL.md §8.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -29,6 +31,7 @@ def pair_keys(pairs, n_total: int):
     return jnp.where(valid, lo * (n_total + 1) + hi, big), valid
 
 
+@functools.partial(jax.jit, static_argnums=3)
 def remap_history(old_pairs, old_history: ContactHistory, new_pairs, n_total: int,
                   touching_old=None):
     """Carry per-contact history from old pair slots to new ones by pair identity.

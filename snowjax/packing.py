@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax_md import minimize, partition
 
 __all__ = ["PackedColumn", "pack_column"]
 
@@ -201,6 +200,10 @@ def _machinery(n: int, n_ground: int, length: float, y_top: float, r_cut: float,
 
     Particles 0..n-1 are the flowing disks, n..n+n_ground-1 the fixed ground disks.
     """
+    # jax_md's package import costs about 10 s (its rigid-body module compiles shapes): only a
+    # packing that misses the cache (snowjax.cache) pays it
+    from jax_md import minimize, partition
+
     n_tot = n + n_ground
     mobile = jnp.arange(n_tot) < n
     box = np.array([length, y_top + 3.0 * (r_cut + skin)])

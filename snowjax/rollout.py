@@ -397,6 +397,8 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                 k is not None and book[k].recording and not err[m]
                 for m, k in enumerate(slot_member))
             snaps = engine.snapshots(states, params) if want else None
+            if snaps is not None:  # one transfer; the members' frames are host slices of it
+                snaps = jax.tree_util.tree_map(np.asarray, snaps)
             for m, k in enumerate(slot_member):
                 if k is None:
                     continue
@@ -405,7 +407,7 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                 b.times.append(t)
                 b.series.append(obs[m])
                 b.wall += t_chunk / slots
-                frame = (jax.tree_util.tree_map(lambda x, m=m: x[m], snaps)
+                frame = (jax.tree_util.tree_map(lambda x, m=m: x[m].copy(), snaps)
                          if snaps is not None else None)
                 if b.time_profiles is not None and not err[m]:
                     b.time_profiles.add(frame, t)

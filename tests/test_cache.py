@@ -1,7 +1,12 @@
 """The on-disk cache of packed columns: a hit equals a fresh packing, and a miss, a corrupt
 entry or a disabled cache still gives the right column."""
 
+import os
+import subprocess
+import sys
+import textwrap
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,3 +112,25 @@ def test_a_command_compiles_through_the_cache_without_a_warning(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [str(tmp_path / "jax"), "7.0"]
+
+
+def test_a_cached_packing_does_not_import_jax_md(isolated):
+    """jax_md's package import costs about 10 s (docs/PERFORMANCE.md, session 28): a column
+    whose packing is in the cache is built without it, a missed one with it."""
+    code = textwrap.dedent("""
+        import sys
+        from snowjax.params import Config
+        from snowjax.setup import build_column
+        build_column(Config(length=0.8, height=0.6, dtype="float64"), seed=5)
+        print("jax_md" in sys.modules)
+    """)
+    env = dict(os.environ, SNOWJAX_CACHE_DIR=str(isolated), JAX_PLATFORMS="cpu")
+
+    def imported():
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+        assert out.returncode == 0, out.stderr[-2000:]
+        return out.stdout.split()[-1]
+
+    assert imported() == "True"  # a miss: packed with jax_md's FIRE and neighbour list
+    assert imported() == "False"  # a hit: read back
