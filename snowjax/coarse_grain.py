@@ -35,6 +35,7 @@ __all__ = [
     "fields",
     "fields_series",
     "profiles",
+    "mass_profiles",
 ]
 
 DEFAULT_BRANCH_ORDER = 8
@@ -441,6 +442,25 @@ def _kernel_peak(spec: _Spec, dtype):
 # ----------------------------------------------------------------------------------------------
 
 
+def _particles(snap: Snapshot, spec: _Spec):
+    """The mobile disks' kernel sums of one frame: (flat [N, S] grid cells, m_w [N, S] their
+    mass-weighted kernel values, [ny, nx_eff, 4] density, momentum x and y, volume fraction)."""
+    pos = jnp.asarray(snap.positions)
+    dtype = pos.dtype
+    vel = jnp.asarray(snap.velocities, dtype)
+    mass = jnp.asarray(snap.masses, dtype)
+    rad = jnp.asarray(snap.radii, dtype)
+    mobile = jnp.asarray(snap.mobile, bool)
+    flat_p, w_p = _stencil(pos, spec)  # [N, S]
+    w_p = w_p * mobile[:, None].astype(dtype)
+    m_w = mass[:, None] * w_p
+    payload = jnp.stack(
+        [m_w, m_w * vel[:, None, 0], m_w * vel[:, None, 1], (jnp.pi * rad**2)[:, None] * w_p],
+        axis=-1,
+    )
+    return flat_p, m_w, _scatter(flat_p, payload, spec)
+
+
 def _fields(snap: Snapshot, spec: _Spec) -> Fields:
     pos = jnp.asarray(snap.positions)
     dtype = pos.dtype
@@ -452,14 +472,7 @@ def _fields(snap: Snapshot, spec: _Spec) -> Fields:
     nxe = 1 if spec.x_averaged else spec.nx
 
     # --- particles: density, momentum, volume fraction --------------------------------------
-    flat_p, w_p = _stencil(pos, spec)  # [N, S]
-    w_p = w_p * mobile[:, None].astype(dtype)
-    m_w = mass[:, None] * w_p
-    payload = jnp.stack(
-        [m_w, m_w * vel[:, None, 0], m_w * vel[:, None, 1], (jnp.pi * rad**2)[:, None] * w_p],
-        axis=-1,
-    )
-    g = _scatter(flat_p, payload, spec)
+    flat_p, m_w, g = _particles(snap, spec)
     rho, mom, phi = g[..., 0], g[..., 1:3], g[..., 3]
 
     n_mob = jnp.sum(mobile)
@@ -701,6 +714,35 @@ def _profiles(snaps: Snapshot, spec: _Spec, batch_size: int | None) -> Profiles:
         flow_height=jnp.nanmean(hf),
         flow_height_per_frame=hf,
     )
+
+
+@partial(jax.jit, static_argnames=("spec", "batch_size"))
+def _mass_profiles(snaps: Snapshot, spec: _Spec, batch_size: int | None):
+    g = jax.lax.map(lambda s: _particles(s, spec)[2], snaps, batch_size=batch_size)
+    n_all = g.shape[0] * g.shape[2]
+    return jnp.sum(g[..., 0], axis=(0, 2)) / n_all, jnp.sum(g[..., 3], axis=(0, 2)) / n_all
+
+
+def mass_profiles(
+    snapshots: Snapshot,
+    L: float,
+    y_grid,
+    dx: float,
+    h: float,
+    *,
+    x_averaged: bool = False,
+    y_binned: bool = False,
+    batch_size: int | None = None,
+):
+    """(density [ny] kg m-2, volume fraction [ny]) of :func:`profiles`, without the contacts,
+    velocities and stresses (a fraction of their cost). Arguments as for :func:`profiles`.
+
+    Example::
+
+        rho, phi = mass_profiles(stacked, 3.2, y, dx, h, x_averaged=True, y_binned=True)
+    """
+    spec = _make_spec(L, y_grid, dx, h, x_averaged, y_binned, DEFAULT_BRANCH_ORDER, 1e-3)
+    return _mass_profiles(snapshots, spec=spec, batch_size=batch_size)
 
 
 def profiles(

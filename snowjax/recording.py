@@ -85,13 +85,14 @@ def coarse_grain_frames(frames, cfg: Config) -> ProfileSet:
     # Density and volume fraction from the mass-conserving variant (kernel averaged exactly over
     # x and over each y cell): point samples of a kernel narrower than the grid spacing alias
     # the layering next to the ground (the 2D-grid volume fraction exceeded 1 there).
-    cons = cg.profiles(stacked, cfg.length, y_big, dx, h, x_averaged=True, y_binned=True)
+    density, phi = cg.mass_profiles(stacked, cfg.length, y_big, dx, h, x_averaged=True,
+                                    y_binned=True)
     a = lambda x: np.asarray(x, dtype=float)[:ny]  # noqa: E731
     st = a(pr.stress)
     return ProfileSet(
         height=a(pr.y), velocity=a(pr.velocity_x), velocity_std=a(pr.velocity_x_std),
-        velocity_y=a(pr.velocity_y), density=a(cons.density),
-        volume_fraction=a(cons.volume_fraction), pressure=a(pr.pressure),
+        velocity_y=a(pr.velocity_y), density=a(density),
+        volume_fraction=a(phi), pressure=a(pr.pressure),
         contact_pressure=a(pr.contact_pressure), kinetic_pressure=a(pr.kinetic_pressure),
         stress_xx=st[..., 0, 0], stress_xy=st[..., 0, 1], stress_yy=st[..., 1, 1],
         bond_fraction=a(pr.bond_fraction), bond_density=a(pr.bond_density),

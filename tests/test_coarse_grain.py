@@ -715,6 +715,12 @@ def test_profiles_statistics_and_flow_height():
     assert interior.sum() == 4
     np.testing.assert_allclose(np.asarray(prof.volume_fraction)[interior], phi_lattice,
                                rtol=1e-12)
+    # the particles-only profiles (what a run's file records) are the same sums
+    rho_m, phi_m = cg.mass_profiles(stacked, LA, YA, DXA, H, x_averaged=True, y_binned=True)
+    np.testing.assert_allclose(np.asarray(phi_m), np.asarray(prof.volume_fraction), rtol=1e-12,
+                               atol=0.0)
+    np.testing.assert_allclose(np.asarray(rho_m), np.asarray(prof.density), rtol=1e-12, atol=0.0)
+    assert np.asarray(rho_m)[interior].min() > 0
     np.testing.assert_allclose(np.asarray(prof.velocity_x)[np.asarray(prof.n_valid) > 0],
                                speeds.mean(), rtol=1e-12)
     # with every (x, t) sample equally valid the std is that of the frame speeds
