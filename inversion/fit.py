@@ -190,6 +190,11 @@ class Evaluator:
         self.n_data = int(dense_layer(profile)[1].shape[0])
         self._ad = None  # the AD estimator, built on first use (spec.gradient == "ad")
 
+    @property
+    def chunk_wall(self) -> float:
+        """s spent stepping the batched chunks (padded and failed slots included), all calls."""
+        return self.engine.chunk_wall
+
     def warm_states(self, ws, batch: int):
         """``batch`` copies of the :class:`snowjax.engine.WarmStart` ``ws`` (a steady flow of
         the same column, e.g. a ``snowjax reproduce`` file's final state) as batched States."""
@@ -389,8 +394,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 # keep what the iterations wrote (the variables of an empty fit file, the
                 # optax state); the rest is the curvature batch's, rewritten by finish
                 keep = set(_empty(spec, base, profile, 1).data_vars)
-                ds = ds.drop_vars([k for k in ds.data_vars if k not in keep
-                                   and not k.startswith(("opt_state_", "scan_"))]
+                ds = ds.drop_vars([k for k in ds.data_vars if k not in keep and not
+                                   k.startswith(("opt_state_", "scan_", "iteration_"))]
                                   + [c for c in ("parameter_", "mode", "fit_height")
                                      if c in ds.coords])
                 ds.attrs["history"] += (
@@ -424,6 +429,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             plus = un[:, None, :] + spec.smoothing * eps
             minus = un[:, None, :] - spec.smoothing * eps
             members = np.concatenate([plus, minus], 1).reshape(n_s * 2 * k_p, 3)
+            chunk0 = ev.chunk_wall
             if states is None:  # cold (or from ``initial``): the full spin-up
                 losses, _, new_states, err = ev(members, start_states, spec.spinup)
             else:
@@ -480,6 +486,13 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             ds["iteration_wall_time_s"].attrs.update(
                 units="s", long_name="wall time of the iteration: simulation, compilation, "
                                      "estimator, the previous iteration's file write")
+            if "iteration_chunk_wall_time_s" not in ds:
+                ds["iteration_chunk_wall_time_s"] = (
+                    ("iteration",), np.full(ds.sizes["iteration"], np.nan),
+                    {"units": "s", "long_name": "of iteration_wall_time_s, the time spent in "
+                                                "the batched chunks of steps (the rest: "
+                                                "snapshots, coarse-graining, estimator, I/O)"})
+            ds["iteration_chunk_wall_time_s"].values[it] = ev.chunk_wall - chunk0
             wall0 = _time.perf_counter()
             ds = _save_opt_state(ds, opt_state)
             # the next iterate, for resuming
@@ -493,10 +506,13 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 for s in range(n_s)))
             if done.all():
                 break
+        chunk0 = ev.chunk_wall
         ds = finish(ds, ev, spec, states, log, initial)
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
+            ds.attrs["curvature_redo_chunk_wall_time_s"] = ev.chunk_wall - chunk0
         else:
+            ds.attrs["curvature_chunk_wall_time_s"] = ev.chunk_wall - chunk0  # its stepping
             ds.attrs["curvature_wall_time_s"] = _time.perf_counter() - wall0
             ds.attrs["wall_time_s"] = float(ds.attrs.get("wall_time_s", 0.0)) + (
                 ds.attrs["curvature_wall_time_s"])  # the curvature batch included

@@ -98,6 +98,9 @@ def enable_compilation_cache() -> Path | None:
     """
     import jax
 
+    # the start-up's table builds and the fit's snapshot programs compile in 0.1-0.5 s each:
+    # JAX's default (1 s) would recompile them in every command
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
     root = cache_dir()
@@ -105,7 +108,4 @@ def enable_compilation_cache() -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(root / "jax"))
     jax.config.update("jax_compilation_cache_max_size", COMPILATION_CACHE_BYTES)
-    # the start-up's table builds and the fit's snapshot programs compile in 0.1-0.5 s each:
-    # JAX's default (1 s) would recompile them in every command
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     return root / "jax"

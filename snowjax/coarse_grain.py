@@ -734,7 +734,7 @@ def mass_profiles(
     y_binned: bool = False,
     batch_size: int | None = None,
 ):
-    """(density [ny] kg m-2, volume fraction [ny]) of :func:`profiles`, without the contacts,
+    """(density [ny] kg m-3, volume fraction [ny]) of :func:`profiles`, without the contacts,
     velocities and stresses (a fraction of their cost). Arguments as for :func:`profiles`.
 
     Example::

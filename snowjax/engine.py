@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import time
 from typing import NamedTuple
 
 import jax
@@ -177,6 +178,7 @@ class BatchEngine:
         self.dtype = jnp.dtype(cfg.dtype)
         self.extra_capacity = 0
         self.reallocations = 0
+        self.chunk_wall = 0.0  # s spent in run_chunk, all calls (the stepping of a rollout)
         self._chunks: dict = {}
         rule, system = self.rule, self.system
         self._snap = jax.jit(jax.vmap(lambda s, p: snapshot(s, system, p.at(s.time), cfg, rule)))
@@ -233,7 +235,7 @@ class BatchEngine:
         builder = self.sim.builder
         bonded = bonded_rows_of_pairs(ws.pairs, ws.history.bond, builder.n_rows,
                                       builder.n_total)
-        nbrs = builder.rebuild(position, self._table, bonded)  # same capacity: no recompile
+        nbrs = builder.rebuild(position, self._table, bonded)  # compiled per bonded-row shape
         if bool(nbrs.did_buffer_overflow):
             nbrs = builder.allocate(position, bonded=bonded)
         state = self.sim.init_fn(position, ws.velocity, ws.angular_velocity, neighbors=nbrs)
@@ -344,6 +346,13 @@ class BatchEngine:
 
     def run_chunk(self, states, params, n_steps: int, max_reallocations: int = 8):
         """``n_steps`` steps of every member: (states [B], observables [B, 5] on the host)."""
+        t0 = time.perf_counter()
+        try:
+            return self._run_chunk(states, params, n_steps, max_reallocations)
+        finally:
+            self.chunk_wall += time.perf_counter() - t0
+
+    def _run_chunk(self, states, params, n_steps: int, max_reallocations: int):
         batch = int(states.position.shape[0])
         good = states
         while True:

@@ -80,16 +80,24 @@ def test_the_command_line_keeps_compiled_programs_in_the_cache(tmp_path, monkeyp
     import jax
 
     old = jax.config.jax_compilation_cache_dir
+    old_min = jax.config.jax_persistent_cache_min_compile_time_secs
+    min_s = cache.CACHE_MIN_COMPILE_S
+    assert min_s < 1.0  # below JAX's default: the start-up's sub-second programs are kept
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     monkeypatch.setenv("SNOWJAX_CACHE_DIR", str(tmp_path))
     try:
         assert cache.enable_compilation_cache() == tmp_path / "jax"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jax")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == min_s
+        jax.config.update("jax_compilation_cache_dir", old)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+        assert cache.enable_compilation_cache() == tmp_path / "mine"
+        assert jax.config.jax_compilation_cache_dir == old  # left to JAX, which reads it
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == min_s  # kept there too
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
-    assert cache.enable_compilation_cache() == tmp_path / "mine"
-    assert jax.config.jax_compilation_cache_dir == old  # left to JAX, which reads the variable
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
     monkeypatch.setenv("SNOWJAX_CACHE_DIR", "off")
     assert cache.enable_compilation_cache() is None

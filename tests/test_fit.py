@@ -450,7 +450,10 @@ def test_twin_experiment_recovers_the_truth_within_the_reported_uncertainty(twin
     # the wall time is kept per iteration and for the curvature batch, and they add up
     per = ds["iteration_wall_time_s"].values[:n]
     assert np.all(per > 0) and np.all(np.isnan(ds["iteration_wall_time_s"].values[n:]))
-    assert float(ds.attrs["curvature_wall_time_s"]) > 0
+    stepping = ds["iteration_chunk_wall_time_s"].values[:n]  # a part of each iteration
+    assert np.all(stepping > 0) and np.all(stepping < per), (stepping, per)
+    assert float(ds.attrs["curvature_wall_time_s"]) > float(
+        ds.attrs["curvature_chunk_wall_time_s"]) > 0
     assert per.sum() + float(ds.attrs["curvature_wall_time_s"]) == pytest.approx(
         float(ds.attrs["wall_time_s"]), rel=1e-9)
     yf = ds["fit_height"].values  # the fitted profile is stored (the bin at y = 0 is empty)
@@ -481,8 +484,13 @@ def test_redo_curvature_keeps_the_iterates_and_reruns_the_batch_from_the_start(t
         np.testing.assert_array_equal(redone[name].values, ds[name].values)
     assert redone.attrs["status"] == "complete" and "curvature batch redone" in \
         redone.attrs["history"]
-    assert float(redone.attrs["curvature_redo_wall_time_s"]) > 0
+    assert float(redone.attrs["curvature_redo_wall_time_s"]) > float(
+        redone.attrs["curvature_redo_chunk_wall_time_s"]) > 0
     assert float(redone.attrs["wall_time_s"]) == float(ds.attrs["wall_time_s"])
+    # the iterations' timings and the first batch's stay as they were
+    for name in ("iteration_wall_time_s", "iteration_chunk_wall_time_s"):
+        np.testing.assert_array_equal(redone[name].values, ds[name].values)
+    assert redone.attrs["curvature_chunk_wall_time_s"] == ds.attrs["curvature_chunk_wall_time_s"]
     s_best, it_best = int(redone.attrs["best_start"]), int(redone.attrs["best_iteration"])
     u_star = ds["u"].values[it_best, s_best]
     # the same batch evaluated afresh from the cold start (the same batch: in float32 a chaotic
