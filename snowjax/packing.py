@@ -200,8 +200,8 @@ def _machinery(n: int, n_ground: int, length: float, y_top: float, r_cut: float,
 
     Particles 0..n-1 are the flowing disks, n..n+n_ground-1 the fixed ground disks.
     """
-    # jax_md's package import costs about 10 s (its rigid-body module compiles shapes): only a
-    # packing that misses the cache (snowjax.cache) pays it
+    # imported here: jax_md's package import compiles its rigid-body shapes, which only a
+    # packing that misses the cache (snowjax.cache) should pay for (docs/PERFORMANCE.md)
     from jax_md import minimize, partition
 
     n_tot = n + n_ground

@@ -35,7 +35,7 @@ def strip(length: float, use_jax_md_wrap: bool = False) -> StripSpace:
         space.displacement(jnp.array([0.1, 1.0]), jnp.array([3.1, 0.5]))  # [0.2, 0.5] m
     """
     if use_jax_md_wrap:
-        from jax_md import space as jmd_space  # lazy: jax_md's import costs about 10 s
+        from jax_md import space as jmd_space  # lazy: jax_md's import is slow (packing.py)
 
         def wrap_dx(dx):
             return jmd_space.periodic_displacement(length, dx)

@@ -256,7 +256,8 @@ def _smallest(cand, keep, k: int, n: int):
     return jnp.stack(out).astype(jnp.int32), jnp.max(jnp.sum(keep, axis=0)) > k
 
 
-# jitted as a whole: op by op, a full-size build compiles ~230 small programs (~7 s per process)
+# jitted as a whole: op by op, every process compiled each of its small programs anew
+# (docs/PERFORMANCE.md, session 28)
 @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
 def _build(b: TableBuilder, position, k: int, kr: int, cap: int, bonded=None) -> ContactTable:
     n, r = b.n_total, b.n_rows

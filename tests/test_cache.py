@@ -123,8 +123,8 @@ def test_a_command_compiles_through_the_cache_without_a_warning(tmp_path):
 
 
 def test_a_cached_packing_does_not_import_jax_md(isolated):
-    """jax_md's package import costs about 10 s (docs/PERFORMANCE.md, session 28): a column
-    whose packing is in the cache is built without it, a missed one with it."""
+    """jax_md's package import is slow (docs/PERFORMANCE.md, session 28): a column whose
+    packing is in the cache is built without it, a missed one with it."""
     code = textwrap.dedent("""
         import sys
         from snowjax.params import Config
