@@ -21,7 +21,7 @@ from .scenarios import SCENARIOS
 from .setup import Start
 from .spec import RunSpec
 
-__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "with_reading", "PAPER_BONDS",
+__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "with_reading", "with_fig7_grid", "PAPER_BONDS",
            "SETUP_FLOW_HEIGHT"]
 
 # What the paper's text says beyond PaperReport: bonds (qualitative) and heights [m].
@@ -114,6 +114,26 @@ def with_reading(mode: Mode, config: dict | None = None, params: dict | None = N
         raise ValueError(f"params {taken} are set by each job (eta_a, eta_f, mu_g)")
     return dataclasses.replace(mode, config=mode.config.replace(**config),
                                params=mode.params._replace(**params))
+
+
+def with_fig7_grid(mode: Mode, mu_g) -> Mode:
+    """``mode`` with Fig 7a's ground frictions replaced by ``mu_g`` (each in [0, 1], at most
+    two decimals: a job's key names it as ``mug0.12``).
+
+    Example::
+
+        with_fig7_grid(FULL, (0.12, 0.14, 0.16, 0.18))
+    """
+    vals = tuple(float(m) for m in mu_g)
+    if not vals:
+        raise ValueError("the Fig 7a grid needs at least one mu_g")
+    bad = [m for m in vals if not (0.0 <= m <= 1.0) or abs(round(m, 2) - m) > 1e-12]
+    if bad:
+        raise ValueError(f"Fig 7a mu_g values must lie in [0, 1] with at most two decimals "
+                         f"(job keys name them as mug0.12), got {bad}")
+    if len({f"{m:.2f}" for m in vals}) != len(vals):
+        raise ValueError(f"Fig 7a mu_g values must be distinct, got {list(vals)}")
+    return dataclasses.replace(mode, fig7_mu_g=tuple(sorted(vals)))
 
 
 def jobs(mode: Mode, seeds: int = 1) -> list[Job]:

@@ -219,6 +219,9 @@ def reproduce(
                                        ", bond_moment_factor=0.5, bonded_dashpot=linear+bond, "
                                        "dt=5e-5) or params.KEY=VALUE (params.stiffness_ratio=2); "
                                        "repeatable; use a directory per reading"),
+    fig7_mu_g: str = typer.Option(None, "--fig7-mu-g", help="Fig 7a's ground frictions instead "
+                                  "of the paper's grid, e.g. 0.12,0.14,0.16 (two decimals at "
+                                  "most; use a directory per grid)"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
     if batch_size < 1:
@@ -228,14 +231,17 @@ def reproduce(
     if devices < 0:
         _fail(f"--cpu-devices must be >= 0, got {devices}")
     host_devices(devices)
-    from .catalogue import FULL, QUICK, with_reading
+    from .catalogue import FULL, QUICK, with_fig7_grid, with_reading
     from .readings import parse_settings
     from .reproduce import reproduce as run_all
 
     keys = [k.strip() for k in only.split(",") if k.strip()] if only else None
+    grid = _floats(fig7_mu_g, "fig7-mu-g") if fig7_mu_g is not None else None
     try:
         cfg, par = parse_settings(settings or [])
         mode = with_reading(QUICK if quick else FULL, cfg, par)
+        if grid is not None:
+            mode = with_fig7_grid(mode, grid)
         summary = run_all(out, mode=mode, only=keys, progress=progress, log=typer.echo,
                           batch_size=batch_size, seeds=seeds)
     except ValueError as e:

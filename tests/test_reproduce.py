@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from snowjax import analysis as A
 from snowjax import reproduce as R
-from snowjax.catalogue import QUICK, with_reading
+from snowjax.catalogue import QUICK, with_fig7_grid, with_reading
 from snowjax.cli import app
 from snowjax.io import read_dataset
 from snowjax.plot import plot_fig7
@@ -472,3 +472,22 @@ def test_a_reading_changes_every_job_and_is_named_in_the_table(tmp_path):
         res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
                                        "--no-progress", *args])
         assert res.exit_code == 2 and needle in res.output, (args, res.output)
+
+
+def test_a_fig7_grid_replaces_fig7a_frictions_and_bad_grids_are_refused(tmp_path):
+    """``--fig7-mu-g`` (``with_fig7_grid``) gives one Fig 7a job per start and friction, each
+    with that mu_g and the paper's expectation for it; the other studies are unchanged."""
+    mode = with_fig7_grid(QUICK, (0.14, 0.12))
+    fig7a = [j for j in R.jobs(mode) if j.study == "fig7a"]
+    assert [j.key for j in fig7a] == ["fig7a_v0_mug0.12", "fig7a_v0_mug0.14",
+                                      "fig7a_v1_mug0.12", "fig7a_v1_mug0.14"]
+    assert [j.spec.ground_friction for j in fig7a] == [0.12, 0.14, 0.12, 0.14]
+    assert fig7a[0].paper["shape"] == "stopped"  # V_ini = 0 above the paper's ~0.09
+    assert "window" in fig7a[2].paper["note"]  # V_ini = 1 m/s inside 0.01-0.4
+    others = [j.key for j in R.jobs(mode) if j.study != "fig7a"]
+    assert others == [j.key for j in R.jobs(QUICK) if j.study != "fig7a"]
+    for grid, needle in (("0.125", "two decimals"), ("1.5", "in [0, 1]"),
+                         ("0.1,0.10", "distinct"), ("a,b", "comma-separated list")):
+        res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
+                                       "--no-progress", "--fig7-mu-g", grid])
+        assert res.exit_code == 2 and needle in res.output, (grid, res.output)
