@@ -39,14 +39,22 @@ int32_t floor_mod(int32_t a, int32_t b) {  // Python's a % b (jnp.remainder of i
   return (m != 0 && ((m < 0) != (b < 0))) ? m + b : m;
 }
 
-// Row i's slots, ascending disk index: the first k of `list` (sorted), padding n.
-void fill_row(int32_t* list, int64_t size, int64_t k, int64_t R, int64_t i, int32_t n,
+// Row i's slots, ascending disk index: the first k of `list` (in any order), padding n. Each
+// entry goes to its rank, as a stable sort would place it (branch-free: a row lists a handful
+// of disks, and the compares of a sort would mispredict).
+void fill_row(const int32_t* list, int64_t size, int64_t k, int64_t R, int64_t i, int32_t n,
               int32_t* out, bool* over) {
-  for (int64_t a = 1; a < size; ++a)  // insertion sort: a row lists a handful of disks
-    for (int64_t b = a; b > 0 && list[b - 1] > list[b]; --b) std::swap(list[b - 1], list[b]);
   if (size > k) *over = true;
-  for (int64_t s = 0; s < k; ++s) out[s * R + i] = s < size ? list[s] : n;
+  for (int64_t s = 0; s < k; ++s) out[s * R + i] = n;
+  for (int64_t a = 0; a < size; ++a) {
+    const int32_t v = list[a];
+    int64_t rank = 0;
+    for (int64_t b = 0; b < size; ++b) rank += (list[b] < v) | ((list[b] == v) & (b < a));
+    if (rank < k) out[rank * R + i] = v;
+  }
 }
+
+constexpr int32_t kChunk = 8;  // candidates per vectorised distance test
 
 template <typename T>
 int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int64_t R,
@@ -78,8 +86,9 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   }
   bool over = fullest > cap;
   // the disks in cell order, structure of arrays: a row's candidates are read contiguously
-  std::vector<T> sx(n), sy(n), sr(n);
-  std::vector<int32_t> sj(n), smob(n);
+  // (padded by a chunk of the candidate test, whose lanes past a span's end are masked)
+  std::vector<T> sx(n + kChunk, T(0)), sy(n + kChunk, T(0)), sr(n + kChunk, T(0));
+  std::vector<int32_t> sj(n + kChunk, -1), smob(n + kChunk, 0);
   for (int64_t p = 0; p < n; ++p) {
     const int32_t d = order[p];
     sx[p] = pos[2 * d], sy[p] = pos[2 * d + 1], sr[p] = rad[d], sj[p] = d;
@@ -92,30 +101,37 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   offsets.erase(std::unique(offsets.begin(), offsets.end()), offsets.end());
   // --- owned and reverse slots of every row (branch-free appends: the distance test is
   // a coin flip that a branch would mispredict)
-  // the disks bonded to each row in the old table (each pair has one owned slot there)
-  std::vector<int32_t> bonded_start(R + 1, 0), bonded;
-  for (int pass = 0; pass < 2; ++pass) {
-    std::vector<int32_t> next(bonded_start.begin(), bonded_start.end() - 1);
-    if (pass == 1) bonded.resize(bonded_start[R]);
-    for (int64_t s = 0; s < Ko * R; s += R)  // slot s + i is row i's (no division per slot)
-      for (int32_t i = 0; i < r32; ++i) {
-        const int32_t j = old_nbr[s + i];
-        if (j >= n32 || j < 0 || !(old_bond[s + i] > T(0))) continue;
-        for (const auto& [a, b] : {std::pair{i, j}, std::pair{j, i}}) {
-          if (a >= r32) continue;
-          if (pass == 0) ++bonded_start[a + 1];
-          else bonded[next[a]++] = b;
-        }
-      }
-    if (pass == 0)
-      for (int64_t a = 0; a < R; ++a) bonded_start[a + 1] += bonded_start[a];
-  }
-  int32_t most_bonded = 0;
-  for (int64_t a = 0; a < R; ++a)
-    most_bonded = std::max(most_bonded, bonded_start[a + 1] - bonded_start[a]);
-  const int64_t most = int64_t(offsets.size()) * 3 * cap + most_bonded;
-  std::vector<int32_t> owned(most + 1), reverse(most + 1);
+  // the old table's bonded pairs beyond the cutoff, for each row (the cell search lists those
+  // within it). The test is the cell search's, made once per pair: from the other end, dx is
+  // -dx exactly and the sum of the radii the same.
   const T quarter_L = T(0.25) * L;  // below it, dx - L round(dx / L) is dx exactly
+  std::vector<int32_t> far_row, far_nb;
+  for (int64_t s = 0; s < Ko * R; s += R)  // slot s + i is row i's (no division per slot)
+    for (int32_t i = 0; i < r32; ++i) {
+      const int32_t j = old_nbr[s + i];
+      if (j >= n32 || j < 0 || j == i || !(old_bond[s + i] > T(0))) continue;
+      if (!((mobile[i] != 0) | (mobile[j] != 0))) continue;
+      T ddx = pos[2 * j] - pos[2 * i];
+      if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
+      const T ddy = pos[2 * j + 1] - pos[2 * i + 1];
+      const T reach = (rad[i] + rad[j]) + skin;
+      if (ddx * ddx + ddy * ddy < reach * reach) continue;
+      far_row.push_back(i), far_nb.push_back(j);
+      if (j < r32) far_row.push_back(j), far_nb.push_back(i);
+    }
+  std::vector<int32_t> bonded_start(R + 1, 0), bonded(far_row.size());
+  for (const int32_t a : far_row) ++bonded_start[a + 1];
+  int32_t most_bonded = 0;
+  for (int64_t a = 0; a < R; ++a) {
+    most_bonded = std::max(most_bonded, bonded_start[a + 1]);
+    bonded_start[a + 1] += bonded_start[a];
+  }
+  {
+    std::vector<int32_t> next(bonded_start.begin(), bonded_start.end() - 1);
+    for (size_t q = 0; q < far_row.size(); ++q) bonded[next[far_row[q]]++] = far_nb[q];
+  }
+  const int64_t most = int64_t(offsets.size()) * 3 * cap + most_bonded;
+  std::vector<int32_t> owned(most + kChunk + 1), reverse(most + kChunk + 1);
   for (int32_t i = 0; i < r32; ++i) {
     // the first cap disks of each neighbouring cell, as spans of the cell order, merged
     // where they follow each other; in ascending cell order, so ascending first disk: rows
@@ -146,19 +162,35 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
       const int32_t p0 = spans[q].first;
       int32_t p1 = spans[q].second;
       while (q + 1 < n_spans && spans[q + 1].first == p1) p1 = spans[++q].second;
-      for (int32_t p = p0; p < p1; ++p) {
-        const int32_t j = sj[p];
-        T ddx = sx[p] - xi;
-        if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
-        const T ddy = sy[p] - yi;
-        const T reach = (ri + sr[p]) + skin;
-        const bool ok = (j != i) & (mob_i | (smob[p] != 0)) &
-                        (ddx * ddx + ddy * ddy < reach * reach);
-        const bool owns = (j >= r32) | (ddx > T(0)) | ((ddx == T(0)) & (ddy > T(0)));
-        owned[n_own] = j;
-        reverse[n_rev] = j;
-        n_own += ok & owns;
-        n_rev += ok & !owns;
+      // the test in chunks of kChunk candidates, branch-free so that it vectorises, then the
+      // appends (the wrap is computed for every lane and kept where |dx| >= L / 4, as before)
+      for (int32_t c = p0; c < p1; c += kChunk) {
+        int32_t code[kChunk];
+        const T* const cx_ = sx.data() + c;
+        const T* const cy_ = sy.data() + c;
+        const T* const cr_ = sr.data() + c;
+        const int32_t* const cj_ = sj.data() + c;
+        const int32_t* const cm_ = smob.data() + c;
+        const int32_t left = p1 - c;
+#pragma omp simd
+        for (int32_t l = 0; l < kChunk; ++l) {
+          const int32_t j = cj_[l];
+          const T ddx0 = cx_[l] - xi;
+          const T wrapped = ddx0 - L * std::nearbyint(ddx0 / L);
+          const T ddx = std::abs(ddx0) >= quarter_L ? wrapped : ddx0;
+          const T ddy = cy_[l] - yi;
+          const T reach = (ri + cr_[l]) + skin;
+          const bool ok = (l < left) & (j != i) & (mob_i | (cm_[l] != 0)) &
+                          (ddx * ddx + ddy * ddy < reach * reach);
+          const bool owns = (j >= r32) | (ddx > T(0)) | ((ddx == T(0)) & (ddy > T(0)));
+          code[l] = ok ? (owns ? 1 : 2) : 0;
+        }
+        for (int32_t l = 0; l < kChunk; ++l) {
+          owned[n_own] = cj_[l];
+          reverse[n_rev] = cj_[l];
+          n_own += code[l] == 1;
+          n_rev += code[l] == 2;
+        }
       }
     }
     for (int32_t q = bonded_start[i]; q < bonded_start[i + 1]; ++q) {  // beyond the cutoff
@@ -166,14 +198,11 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
       T ddx = pos[2 * j] - xi;
       if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
       const T ddy = pos[2 * j + 1] - yi;
-      const T reach = (ri + rad[j]) + skin;
-      const bool ok = (j != i) & (mob_i | (mobile[j] != 0)) &
-                      !(ddx * ddx + ddy * ddy < reach * reach);
       const bool owns = (j >= r32) | (ddx > T(0)) | ((ddx == T(0)) & (ddy > T(0)));
       owned[n_own] = j;
       reverse[n_rev] = j;
-      n_own += ok & owns;
-      n_rev += ok & !owns;
+      n_own += owns;
+      n_rev += !owns;
     }
     fill_row(owned.data(), n_own, K, R, i, n32, nbr, &over);
     fill_row(reverse.data(), n_rev, Kr, R, i, n32, rev_row, &over);
@@ -191,8 +220,11 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
       const int32_t oc = o < 0 ? 0 : (o > r32 - 1 ? r32 - 1 : o);
       int32_t slot = 0;
       bool hit = false;
-      for (int64_t k = 0; k < K && !hit; ++k)
-        if (nbr[k * R + oc] == i) slot = int32_t(k), hit = true;
+      for (int64_t k = K - 1; k >= 0; --k) {  // the first slot holding i (a row lists it once)
+        const bool here = nbr[k * R + oc] == i;
+        slot = here ? int32_t(k) : slot;
+        hit |= here;
+      }
       rev_slot[kk * R + i] = slot;
       if (o < n32 && !hit) over = true;  // the owner had no room for it
     }
