@@ -14,6 +14,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 from .params import Config, Params
@@ -21,8 +22,8 @@ from .scenarios import SCENARIOS
 from .setup import Start
 from .spec import RunSpec
 
-__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "with_reading", "with_fig7_grid", "PAPER_BONDS",
-           "SETUP_FLOW_HEIGHT"]
+__all__ = ["Mode", "FULL", "QUICK", "Job", "jobs", "with_reading", "with_fig7_grid",
+           "with_fig7b_duration", "PAPER_BONDS", "SETUP_FLOW_HEIGHT"]
 
 # What the paper's text says beyond PaperReport: bonds (qualitative) and heights [m].
 PAPER_BONDS = {
@@ -134,6 +135,20 @@ def with_fig7_grid(mode: Mode, mu_g) -> Mode:
     if len({f"{m:.2f}" for m in vals}) != len(vals):
         raise ValueError(f"Fig 7a mu_g values must be distinct, got {list(vals)}")
     return dataclasses.replace(mode, fig7_mu_g=tuple(sorted(vals)))
+
+
+def with_fig7b_duration(mode: Mode, seconds: float) -> Mode:
+    """``mode`` with Fig 7b's decays run for ``seconds`` [s] (> 0) before their recording.
+
+    Example::
+
+        with_fig7b_duration(FULL, 90.0)  # the paper's figure: 40 s
+    """
+    seconds = float(seconds)
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"the Fig 7b decay duration must be a finite number of seconds > 0, "
+                         f"got {seconds}")
+    return dataclasses.replace(mode, decay_duration=seconds)
 
 
 def jobs(mode: Mode, seeds: int = 1) -> list[Job]:

@@ -222,6 +222,9 @@ def reproduce(
     fig7_mu_g: str = typer.Option(None, "--fig7-mu-g", help="Fig 7a's ground frictions instead "
                                   "of the paper's grid, e.g. 0.12,0.14,0.16 (two decimals at "
                                   "most; use a directory per grid)"),
+    fig7b_duration: float = typer.Option(None, "--fig7b-duration", help="seconds of Fig 7b's "
+                                         "decays before their recording (paper: 40; use a "
+                                         "directory per duration)"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
     if batch_size < 1:
@@ -231,7 +234,7 @@ def reproduce(
     if devices < 0:
         _fail(f"--cpu-devices must be >= 0, got {devices}")
     host_devices(devices)
-    from .catalogue import FULL, QUICK, with_fig7_grid, with_reading
+    from .catalogue import FULL, QUICK, with_fig7_grid, with_fig7b_duration, with_reading
     from .readings import parse_settings
     from .reproduce import reproduce as run_all
 
@@ -242,6 +245,8 @@ def reproduce(
         mode = with_reading(QUICK if quick else FULL, cfg, par)
         if grid is not None:
             mode = with_fig7_grid(mode, grid)
+        if fig7b_duration is not None:
+            mode = with_fig7b_duration(mode, fig7b_duration)
         summary = run_all(out, mode=mode, only=keys, progress=progress, log=typer.echo,
                           batch_size=batch_size, seeds=seeds)
     except ValueError as e:

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from snowjax import analysis as A
 from snowjax import reproduce as R
-from snowjax.catalogue import QUICK, with_fig7_grid, with_reading
+from snowjax.catalogue import QUICK, with_fig7_grid, with_fig7b_duration, with_reading
 from snowjax.cli import app
 from snowjax.io import read_dataset
 from snowjax.plot import plot_fig7
@@ -491,3 +491,19 @@ def test_a_fig7_grid_replaces_fig7a_frictions_and_bad_grids_are_refused(tmp_path
         res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
                                        "--no-progress", "--fig7-mu-g", grid])
         assert res.exit_code == 2 and needle in res.output, (grid, res.output)
+
+
+def test_a_fig7b_duration_lengthens_only_the_decays_and_bad_ones_are_refused(tmp_path):
+    """``--fig7b-duration`` (``with_fig7b_duration``) sets the fixed duration of the Fig 7b
+    decays before their recording; no other job changes."""
+    mode = with_fig7b_duration(QUICK, 4.0)
+    new, old = R.jobs(mode), R.jobs(QUICK)
+    for a, b in zip(new, old, strict=True):
+        if a.study == "fig7b":
+            assert (a.spec.t_min, a.spec.t_max) == (4.0, 4.0) != (b.spec.t_min, b.spec.t_max)
+        else:
+            assert a.spec == b.spec, a.key
+    for value in ("0", "-2", "inf"):
+        res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
+                                       "--no-progress", f"--fig7b-duration={value}"])
+        assert res.exit_code == 2 and "finite number of seconds > 0" in res.output, res.output
