@@ -9,7 +9,7 @@ import pytest
 
 from snowjax import native
 from snowjax.neighbors import displacement_criterion
-from snowjax.params import Config, ParameterError
+from snowjax.params import Config, ParameterError, Params
 from snowjax.rules import ExactRule, SmoothRule
 from snowjax.state import ErrorCode
 from snowjax.step import needs_rebuild, simulator, step_kernel
@@ -57,6 +57,30 @@ def test_native_and_xla_steps_agree_over_1500_steps_in_fp64(rule):
         scale = max(float(jnp.max(jnp.abs(h_a))), 1.0)
         np.testing.assert_allclose(h_b, h_a, rtol=0, atol=1e-9 * scale, err_msg=name)
     assert float(jnp.sum(a.history.bond > 0)) >= 10  # bonds are exercised
+
+
+def test_a_float_step_moves_the_other_ends_values_as_the_xla_step():
+    # The tests above run the double kernel; the float one is a separate instantiation (its
+    # own vector code). One step from the same state: the velocity and spin changes agree with
+    # the XLA step's to rounding (the float step's forces differ from XLA's by ~1e-6 of their
+    # scale), while a value gathered from the wrong disk or field changes them by order one
+    # (a transposed gather that swapped vx and vy failed it at 0.11, against 1e-4 allowed).
+    cfg, system, pos, vel, _ = _column()
+    cfg = cfg.replace(dtype="float32")
+    params = Params(bond_force=40.0, bond_strength=3e3).astype(jnp.float32)
+    pos, vel = pos.astype(jnp.float32), vel.astype(jnp.float32)
+    out = []
+    for kernel in ("xla", "native"):
+        sim = simulator(system, cfg.replace(step_kernel=kernel), ExactRule())
+        st = sim.init_fn(pos, vel, omega=jnp.linspace(-3.0, 3.0, pos.shape[0], dtype=jnp.float32))
+        new = jax.jit(sim.step_fn)(st, params)
+        assert int(new.error) == 0
+        out.append((np.asarray(new.velocity - st.velocity, np.float64),
+                    np.asarray(new.angular_velocity - st.angular_velocity, np.float64)))
+    (dv_x, dw_x), (dv_n, dw_n) = out
+    assert np.max(np.abs(dv_x)) > 1e-3 and np.max(np.abs(dw_x)) > 1e-2  # contacts act
+    np.testing.assert_allclose(dv_n, dv_x, rtol=0, atol=1e-4 * np.max(np.abs(dv_x)))
+    np.testing.assert_allclose(dw_n, dw_x, rtol=0, atol=1e-4 * np.max(np.abs(dw_x)))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
