@@ -6,6 +6,13 @@ member's rebuild alone, the snapshots, and the coarse-graining of an average's f
 
     python docs/perf/2026-12-22s20_fit_probe.py out/reproduce_s1/scenario_1.nc --batch 4 \
         --chunks 5 [--devices 2] [--rule exact] [--skin 0.036]
+
+Session 29 added the members' parameters (centres of a 30 % lognormal spread in eta, +- 0.03
+in mu_g; the defaults are session 20's front-like values) and ``--frames 0`` (stepping only),
+e.g. the tail fit's flow::
+
+    python docs/perf/2026-12-22s20_fit_probe.py out/reproduce_s1/scenario_7.nc --batch 8 \
+        --devices 2 --chunks 4 --eta-a 10 --eta-f 0.1 --mu-g 0.35 --frames 0
 """
 
 import argparse
@@ -21,7 +28,10 @@ ap.add_argument("--chunks", type=int, default=5)
 ap.add_argument("--devices", type=int, default=1)
 ap.add_argument("--rule", default="smooth")
 ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: the fit's)")
-ap.add_argument("--frames", type=int, default=50)
+ap.add_argument("--frames", type=int, default=50, help="0: stepping only")
+ap.add_argument("--eta-a", type=float, default=0.1)
+ap.add_argument("--eta-f", type=float, default=10.0)
+ap.add_argument("--mu-g", type=float, default=0.5)
 ap.add_argument("--trace", default=None, help="trace one more chunk into this folder and "
                 "print the compiled programs' time by operation")
 args = ap.parse_args()
@@ -50,9 +60,10 @@ b = args.batch
 one = eng.warm_state(ws)
 states = eng.adopt([one] * b)
 rng = np.random.default_rng(0)
-params = eng.params(0.1 * np.exp(0.3 * rng.standard_normal(b)),
-                    10.0 * np.exp(0.3 * rng.standard_normal(b)),
-                    np.clip(0.5 + 0.03 * rng.standard_normal(b), 0.3, 0.7))
+params = eng.params(args.eta_a * np.exp(0.3 * rng.standard_normal(b)),
+                    args.eta_f * np.exp(0.3 * rng.standard_normal(b)),
+                    np.clip(args.mu_g + 0.03 * rng.standard_normal(b), args.mu_g - 0.2,
+                            args.mu_g + 0.2))
 print(f"devices {len(eng.devices)}, batch {b}, kernel threads {threads()}, rule {base.rule}, "
       f"disks {one.position.shape[0]}", flush=True)
 
@@ -106,6 +117,8 @@ for _ in range(20):
     ts.append(time.perf_counter() - t)
 print(f"one member's rebuild alone: median {1e3 * np.median(ts):.2f} ms", flush=True)
 
+if not args.frames:
+    sys.exit(0)
 # snapshots and the coarse-graining of one member's average
 t = time.perf_counter()
 frames = []
