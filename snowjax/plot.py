@@ -130,38 +130,64 @@ def plot_scenario_job(job, ds, out: Path):
                    title=job.key)
 
 
+_SEED_STYLES = (("o", "-"), ("s", "--"), ("^", ":"), ("D", "-."))
+
+
 def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
-    """Fig 7 analogue. ``failed``: the Fig 7a Jobs that failed; each is drawn as a cross on the
-    axis at its mu_g, and the line is broken there instead of joining its neighbours."""
+    """Fig 7 analogue: every packing seed in ``results`` (``ds.attrs["seed"]``, default 0) as
+    its own line, seed 0 solid. ``failed``: the Fig 7a Jobs that failed; each is drawn as a
+    cross on the axis at its mu_g, and its seed's line is broken there. A study with no
+    results gets a panel that says so."""
     from .analysis import recording_mean_velocity
 
+    def seed(ds):
+        return int(ds.attrs.get("seed", 0))
+
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig7a = {k: ds for k, ds in results.items() if k.startswith("fig7a_")}
+    seeds = sorted({seed(ds) for ds in fig7a.values()} | {j.spec.seed for j in failed})
     marked = False
     for v_ini, color in ((0.0, "k"), (1.0, "r")):
-        pts = sorted((ds.attrs["mu_g"], recording_mean_velocity(ds))
-                     for key, ds in results.items() if key.startswith(f"fig7a_v{v_ini:g}_"))
-        bad = sorted(j.spec.ground_friction for j in failed
-                     if j.key.startswith(f"fig7a_v{v_ini:g}_"))
-        pts = sorted(pts + [(mu, np.nan) for mu in bad])  # NaN breaks the line
-        if pts:
-            a.plot(*zip(*pts, strict=True), "o-", color=color, label=f"V_ini = {v_ini:g} m/s")
-        if bad:
-            a.plot(bad, np.zeros(len(bad)), "x", color=color, ms=9, mew=2, clip_on=False,
-                   label=None if marked else "run failed (no result)")
-            marked = True
-    a.axvline(0.09, color="k", ls=":", label="paper: starts below mu_g 0.09 (V_ini = 0)")
-    a.axvline(0.4, color="r", ls=":", label="paper: stops above mu_g 0.4 (V_ini = 1)")
-    a.set_xlabel("ground friction mu_g")
-    a.set_ylabel("mean velocity over the recording [m/s]")
-    a.legend(fontsize=7)
-    decays = sorted((ds.attrs["start_v_ini"], ds) for key, ds in results.items()
+        prefix = f"fig7a_v{v_ini:g}_"
+        for s in seeds:
+            pts = sorted((ds.attrs["mu_g"], recording_mean_velocity(ds))
+                         for key, ds in fig7a.items() if key.startswith(prefix) and seed(ds) == s)
+            bad = sorted(j.spec.ground_friction for j in failed
+                         if j.key.startswith(prefix) and j.spec.seed == s)
+            pts = sorted(pts + [(mu, np.nan) for mu in bad])  # NaN breaks the line
+            marker, style = _SEED_STYLES[seeds.index(s) % len(_SEED_STYLES)]
+            label = f"V_ini = {v_ini:g} m/s" + (f", seed {s}" if len(seeds) > 1 else "")
+            if pts:
+                a.plot(*zip(*pts, strict=True), marker=marker, ls=style, color=color,
+                       label=label)
+            if bad:
+                a.plot(bad, np.zeros(len(bad)), "x", color=color, ms=9, mew=2, clip_on=False,
+                       label=None if marked else "run failed (no result)")
+                marked = True
+    decays = sorted((ds.attrs["start_v_ini"], seed(ds), ds) for key, ds in results.items()
                     if key.startswith("fig7b_"))
-    for v_ini, ds in decays:
-        b.plot(ds["time"], ds["mean_velocity"], label=f"V_ini = {v_ini:g} m/s")
-    b.axhline(2.0, color="k", ls=":", label="paper: all decay to ~2 m/s")
-    b.set_xlabel("time [s]")
-    b.set_ylabel("mean velocity [m/s]")
-    b.legend(fontsize=7)
+    starts = sorted({v for v, _, _ in decays})
+    decay_seeds = sorted({s for _, s, _ in decays})
+    for v_ini, s, ds in decays:
+        _, style = _SEED_STYLES[decay_seeds.index(s) % len(_SEED_STYLES)]
+        b.plot(ds["time"], ds["mean_velocity"], ls=style, color=f"C{starts.index(v_ini)}",
+               label=f"V_ini = {v_ini:g} m/s" + (f", seed {s}" if len(decay_seeds) > 1 else ""))
+    for ax, shown, name in ((a, fig7a or failed, "Fig 7a"), (b, decays, "Fig 7b")):
+        if not shown:
+            ax.text(0.5, 0.5, f"{name}: no results in this directory", ha="center", va="center",
+                    transform=ax.transAxes)
+            ax.set_axis_off()
+    if fig7a or failed:
+        a.axvline(0.09, color="k", ls=":", label="paper: starts below mu_g 0.09 (V_ini = 0)")
+        a.axvline(0.4, color="r", ls=":", label="paper: stops above mu_g 0.4 (V_ini = 1)")
+        a.set_xlabel("ground friction mu_g")
+        a.set_ylabel("mean velocity over the recording [m/s]")
+        a.legend(fontsize=7)
+    if decays:
+        b.axhline(2.0, color="k", ls=":", label="paper: all decay to ~2 m/s")
+        b.set_xlabel("time [s]")
+        b.set_ylabel("mean velocity [m/s]")
+        b.legend(fontsize=7)
     fig.suptitle(f"Fig 7 analogue (eta_f = 0.1, eta_a = 10; {mode.name} mode)")
     path = out / "fig7.png"
     fig.savefig(path, dpi=110)

@@ -402,20 +402,18 @@ def _reproduce(out, quick, only, progress, mode, log, batch_size, devices, seeds
                 results[job.key] = read_dataset(path)
             elif _failure(out, job) is not None:
                 failed[job.key] = _failure(out, job)
-    # figures (seed 0): for jobs run now, or whose picture is missing
+    # figures: the scenarios' of seed 0, Fig 7's of every seed; for jobs run now, or whose
+    # picture is missing
     for job in todo:
         ds = results.get(job.key)
         if ds is None or job.study != "scenario" or job.base is not None:
             continue
         if job.key in ran or not (out / f"{job.key}_particles.png").exists():
             plot_scenario_job(job, ds, out)
-    seed0 = {j.key for j in everything if j.base is None}
-    if any(k.startswith("fig7") for k in results if k in seed0) and (
-            any(k.startswith("fig7") for k in ran if k in seed0)
-            or not (out / "fig7.png").exists()):
-        plot_fig7({k: ds for k, ds in results.items() if k in seed0}, out, mode,
-                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"
-                               and j.key in seed0))
+    if any(k.startswith("fig7") for k in results) and (
+            any(k.startswith("fig7") for k in ran) or not (out / "fig7.png").exists()):
+        plot_fig7({k: ds for k, ds in results.items() if k.startswith("fig7")}, out, mode,
+                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"))
     if "fig10_transition" in results and ("fig10_transition" in ran
                                           or not (out / "fig10.png").exists()):
         plot_fig10(results["fig10_transition"], results.get("scenario_1"), out, mode)

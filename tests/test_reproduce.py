@@ -356,7 +356,7 @@ def test_fig7_marks_a_failed_member_and_breaks_its_line(tmp_path, monkeypatch):
 def test_seeds_repeat_every_job_and_the_table_gives_means_and_spreads(tmp_path):
     """``seeds=3``: each job runs with packing seeds 0, 1, 2 (other packings, so other
     results); table.csv's row is their mean with the standard deviation in ``*_spread``,
-    table_seeds.csv keeps the three runs, and the figures are seed 0's."""
+    table_seeds.csv keeps the three runs, and the scenario figures are seed 0's."""
     mode = _tiny_mode()
     summary = R.reproduce(tmp_path, progress=False, log=lambda s: None, mode=mode, seeds=3,
                           only=["scenario_1", "fig7b_v3"])
@@ -507,3 +507,34 @@ def test_a_fig7b_duration_lengthens_only_the_decays_and_bad_ones_are_refused(tmp
         res = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(tmp_path / "x"),
                                        "--no-progress", f"--fig7b-duration={value}"])
         assert res.exit_code == 2 and "finite number of seconds > 0" in res.output, res.output
+
+
+def test_fig7_draws_every_seed_and_says_when_a_study_has_no_results(tmp_path, monkeypatch):
+    """With several packing seeds, each seed's Fig 7a points are their own line (seed 0 solid),
+    each decay its own curve; a study without results gets a panel that says so."""
+    import matplotlib.figure
+    import xarray as xr
+
+    results = {f"fig7a_v1_mug{mu:.2f}{sfx}": xr.Dataset(
+        {"mean_velocity": ("time", [mu * 10.0 + s])}, attrs={"mu_g": mu, "seed": s})
+        for mu in (0.1, 0.3) for s, sfx in ((0, ""), (1, "_seed1"))}
+    seen = {}
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, path, **kw: seen.setdefault("fig", self))
+    plot_fig7(results, tmp_path, _tiny_mode())
+    a, b = seen["fig"].axes
+    red = {ln.get_label(): ln for ln in a.get_lines()
+           if ln.get_color() == "r" and ln.get_label().startswith("V_ini")}
+    assert set(red) == {"V_ini = 1 m/s, seed 0", "V_ini = 1 m/s, seed 1"}
+    np.testing.assert_allclose(red["V_ini = 1 m/s, seed 1"].get_ydata(), [2.0, 4.0])
+    assert red["V_ini = 1 m/s, seed 0"].get_linestyle() == "-"
+    assert red["V_ini = 1 m/s, seed 1"].get_linestyle() == "--"
+    assert "Fig 7b: no results in this directory" in [t.get_text() for t in b.texts]
+    decays = {f"fig7b_v3{sfx}": xr.Dataset(
+        {"mean_velocity": ("time", [3.0, 2.0])}, coords={"time": [0.0, 1.0]},
+        attrs={"start_v_ini": 3.0, "seed": s}) for s, sfx in ((0, ""), (2, "_seed2"))}
+    seen.clear()
+    plot_fig7(decays, tmp_path, _tiny_mode())
+    a, b = seen["fig"].axes
+    assert len([ln for ln in b.get_lines() if ln.get_label().startswith("V_ini = 3")]) == 2
+    assert "Fig 7a: no results in this directory" in [t.get_text() for t in a.texts]
