@@ -142,7 +142,7 @@ def with_fig7b_duration(mode: Mode, seconds: float) -> Mode:
 
     Example::
 
-        with_fig7b_duration(FULL, 90.0)  # the paper's figure: 40 s
+        with_fig7b_duration(FULL, 90.0)  # FULL's own: 40 s (docs/MODEL.md, choices)
     """
     seconds = float(seconds)
     if not (math.isfinite(seconds) and seconds > 0):

@@ -223,8 +223,8 @@ def reproduce(
                                   "of the paper's grid, e.g. 0.12,0.14,0.16 (two decimals at "
                                   "most; use a directory per grid)"),
     fig7b_duration: float = typer.Option(None, "--fig7b-duration", help="seconds of Fig 7b's "
-                                         "decays before their recording (paper: 40; use a "
-                                         "directory per duration)"),
+                                         "decays before their recording (default 40, a "
+                                         "reading of the paper; use a directory per duration)"),
 ):
     """Reproduce the paper: scenarios 1-7, Fig 7 and Fig 10; netCDF, figures, table.csv/md."""
     if batch_size < 1:
