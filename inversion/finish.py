@@ -45,8 +45,8 @@ from inversion.uncertainty import (
 )
 from snowjax.state import describe_error
 
-__all__ = ["finish", "POOR_CHI2", "misfit_warning", "claimed_modes", "curvature_donor", "Bowl",
-           "best_iterate", "fit_bowl"]
+__all__ = ["finish", "POOR_CHI2", "misfit_warning", "claimed_modes", "curvature_donor",
+           "recent_mean", "Bowl", "best_iterate", "fit_bowl"]
 
 POOR_CHI2 = 4.0
 """chi2 (mean squared normalised residual) above which the best fit is reported as not
@@ -86,13 +86,24 @@ def curvature_donor(last_losses, start: int, per: int) -> int:
     return start * per + (int(np.argmin(np.where(ok, last, np.inf))) if ok.any() else 0)
 
 
+def recent_mean(loss, patience: int) -> np.ndarray:
+    """[S] each start's mean chi2 over its last ``patience`` measured iterations (``loss``
+    [I, S], NaN where a start was not simulated); NaN for a start with none."""
+    loss = np.asarray(loss, float)
+    out = np.full(loss.shape[1], np.nan)
+    for s in range(loss.shape[1]):
+        measured = loss[np.isfinite(loss[:, s]), s]
+        if measured.size:
+            out[s] = measured[-patience:].mean()
+    return out
+
+
 def best_iterate(ds: xr.Dataset, patience: int) -> tuple[int, int, np.ndarray]:
     """(start, iteration, u [3]) of the best iterate: the start with the lowest mean chi2 over
-    its last ``patience`` iterations, at its own lowest chi2."""
+    its last ``patience`` measured iterations (:func:`recent_mean`), at its own lowest chi2."""
     n = int(ds.attrs["completed_iterations"])
     loss = ds["loss"].values[:n]
-    window = loss[max(0, n - patience):]
-    s_best = int(np.nanargmin(np.nanmean(window, 0)))
+    s_best = int(np.nanargmin(recent_mean(loss, patience)))
     it_best = int(np.nanargmin(loss[:, s_best]))
     return s_best, it_best, ds["u"].values[it_best, s_best]
 
@@ -272,8 +283,12 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     # best in the last iteration. One common state (not each slot's own) keeps the batch's
     # differences due to the parameters, and a slot whose flow stopped or failed is not
     # carried on (a stopped cohesive plug stays stopped: that was chi2's floor in a tail fit)
-    donor = None if states is None else curvature_donor(ds["sample_loss"].values[n - 1],
-                                                        s_best, 2 * spec.pairs)
+    # (its last measured iteration: a stopped start that no longer led was not simulated)
+    per = 2 * spec.pairs
+    sampled = np.isfinite(ds["sample_loss"].values[:n, s_best * per:(s_best + 1) * per])
+    last = int(np.flatnonzero(sampled.any(1))[-1]) if sampled.any() else n - 1
+    donor = None if states is None else curvature_donor(ds["sample_loss"].values[last],
+                                                        s_best, per)
 
     def evaluate(m):
         if donor is not None:

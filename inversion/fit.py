@@ -29,7 +29,14 @@ import xarray as xr
 
 from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.estimators import antithetic_gradient, quadratic_hessian
-from inversion.finish import POOR_CHI2, claimed_modes, curvature_donor, finish, misfit_warning
+from inversion.finish import (
+    POOR_CHI2,
+    claimed_modes,
+    curvature_donor,
+    finish,
+    misfit_warning,
+    recent_mean,
+)
 from inversion.misfit import dense_layer, make_misfit, simulated_profile
 from inversion.profiles import VelocityProfile
 from inversion.uncertainty import (
@@ -429,13 +436,20 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             plus = un[:, None, :] + spec.smoothing * eps
             minus = un[:, None, :] - spec.smoothing * eps
             members = np.concatenate([plus, minus], 1).reshape(n_s * 2 * k_p, 3)
+            # a stopped start is not simulated again unless it leads (see simulated_starts)
+            run = simulated_starts(ds["loss"].values[:it], done, spec.patience)
+            rows = np.flatnonzero(np.repeat(run, 2 * k_p))
             chunk0 = ev.chunk_wall
-            if states is None:  # cold (or from ``initial``): the full spin-up
-                losses, _, new_states, err = ev(members, start_states, spec.spinup)
-            else:
-                losses, _, new_states, err = ev(members, states, spec.relax)
+            prev = start_states if states is None else states
+            run_losses, _, run_states, run_err = ev(
+                members[rows], _take(prev, rows, members.shape[0]),
+                spec.spinup if states is None else spec.relax)
+            losses = np.full(members.shape[0], np.nan)
+            losses[rows] = run_losses
+            err = np.zeros(members.shape[0], np.asarray(run_err).dtype)
+            err[rows] = np.asarray(run_err)
+            new_states = _put(ev.engine, prev, rows, run_states, members.shape[0])
             states = new_states if spec.warm_start else None
-            err = np.asarray(err)
             if states is not None and err.any():
                 states = heal_states(states, err, 2 * k_p)
                 if states is None:
@@ -443,21 +457,26 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 else:
                     log(f"iteration {it + 1}: {int(np.count_nonzero(err))} member(s) failed; "
                         "their slots continue from a healthy member's flow")
-            ds["sample_u"].values[it] = members
+            ds["sample_u"].values[it] = np.where(np.repeat(run, 2 * k_p)[:, None], members,
+                                                 np.nan)
             ds["sample_loss"].values[it] = losses
             losses = losses.reshape(n_s, 2, k_p)
-            failed = np.asarray(err).reshape(n_s, 2 * k_p).astype(bool).sum(1)
+            failed = err.reshape(n_s, 2 * k_p).astype(bool).sum(1)
             # a failed member voids its pair: both get the start's mean finite loss, so that the
             # pair adds nothing to the gradient (the estimate then averages fewer pairs)
-            bad = ~np.isfinite(losses).all(1, keepdims=True)  # [S, 1, K]
+            lr = losses[run]
+            bad = ~np.isfinite(lr).all(1, keepdims=True)  # [S_run, 1, K]
             with np.errstate(invalid="ignore"):
-                fill = np.nanmean(np.where(np.isfinite(losses), losses, np.nan), axis=(1, 2),
-                                  keepdims=True) if np.isfinite(losses).any() else 0.0
-            losses = np.where(bad, fill, losses)
-            g, g_std, loss, loss_std = antithetic_gradient(losses[:, 0], losses[:, 1], eps,
-                                                           spec.smoothing)
+                fill = np.nanmean(np.where(np.isfinite(lr), lr, np.nan), axis=(1, 2),
+                                  keepdims=True) if np.isfinite(lr).any() else 0.0
+            lr = np.where(bad, fill, lr)
+            g, g_std = np.zeros((n_s, 3)), np.full((n_s, 3), np.nan)
+            loss, loss_std = np.full(n_s, np.nan), np.full(n_s, np.nan)
+            g[run], g_std[run], loss[run], loss_std[run] = antithetic_gradient(
+                lr[:, 0], lr[:, 1], eps[run], spec.smoothing)
             if spec.gradient == "ad":  # the same members' flows, their windowed tangents
-                g, g_std = ad_gradient(ev, members, new_states, err, n_s)
+                g[run], g_std[run] = ad_gradient(ev, members[rows], run_states, run_err,
+                                                 int(run.sum()))
             g = np.where(done[:, None], 0.0, g)
             ds["u"].values[it] = un
             ds["theta"].values[it] = to_physical(un, lo_hi)
@@ -501,8 +520,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 write_dataset(ds, out)
             th = to_physical(un, lo_hi)
             log(f"iteration {it + 1}/{spec.max_iter} ({elapsed:.0f} s): " + "; ".join(
-                f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.3f} at eta_a {th[s, 0]:.3g} "
-                f"eta_f {th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
+                (f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.3f}" if run[s] else
+                 f"start {s}: not simulated") + f" at eta_a {th[s, 0]:.3g} eta_f "
+                f"{th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
                 for s in range(n_s)))
             if done.all():
                 break
@@ -583,6 +603,48 @@ def ad_gradient(ev: Evaluator, members, states, err, n_starts: int):
     bad = np.asarray(err).astype(bool)
     est = ev._ad(members, states, windows=spec.ad_windows, skip=bad)
     return pair_mean_gradient(est.grad.reshape(n_starts, -1, 3), ~bad.reshape(n_starts, -1))
+
+
+def simulated_starts(loss, done, patience: int) -> np.ndarray:
+    """[S] bool, the starts an iteration simulates: those not stopped, and the one that leads
+    (:func:`inversion.finish.recent_mean`'s lowest, from the iterations ``loss`` [I, S] so far)
+    even if stopped, so that its members keep sampling the bowl the curvature batch fits
+    (:func:`inversion.finish.fit_bowl`). A stopped start that trails costs steps and adds
+    nothing: its iterate no longer moves."""
+    run = ~np.asarray(done, bool)
+    mean = recent_mean(np.asarray(loss, float), patience) if len(loss) else np.array([])
+    if np.isfinite(mean).any():
+        run[int(np.nanargmin(mean))] = True
+    return run
+
+
+def _take(states, rows, size: int):
+    """Batched States ``states`` ([size] members, or None) at the members ``rows``."""
+    if states is None or rows.size == size:
+        return states
+    return jax.tree_util.tree_map(lambda x: x[rows], states)
+
+
+def _put(engine, states, rows, new, size: int):
+    """Batched States of ``size`` members: ``new`` at ``rows``, ``states`` elsewhere (None: a
+    copy of ``new``'s first member). The members are written in place where both batches have
+    one table size, so a simulated member's state is exactly ``new``'s; else stacked onto one
+    size (:meth:`snowjax.engine.BatchEngine.adopt`)."""
+    if rows.size == size:
+        return new
+    if states is None:
+        return jax.tree_util.tree_map(lambda x: x[np.zeros(size, int)], new)
+    a, b = jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(new)
+    if jax.tree_util.tree_structure(states) == jax.tree_util.tree_structure(new) and all(
+            x.shape[1:] == y.shape[1:] for x, y in zip(a, b, strict=True)):
+        return jax.tree_util.tree_map(lambda x, y: jnp.asarray(x).at[rows].set(y), states, new)
+    at = {int(m): k for k, m in enumerate(rows)}
+
+    def member(m):
+        tree, k = (new, at[m]) if m in at else (states, m)
+        return jax.tree_util.tree_map(lambda x: x[k], tree)
+
+    return engine.adopt([member(m) for m in range(size)])
 
 
 def heal_states(states, err, group: int):

@@ -103,6 +103,9 @@ _NODES, _WEIGHTS = np.polynomial.hermite_e.hermegauss(200)
 _WEIGHTS = _WEIGHTS / math.sqrt(2.0 * math.pi)
 
 
+_LOG_FLOAT_MAX = math.log(np.finfo(float).max)
+
+
 def _truncation(m, s, box):
     """Standardised limits (alpha, beta) of N(m, s^2) truncated to ``box`` (or unbounded)."""
     if box is None:
@@ -145,11 +148,19 @@ def physical_std(u, u_std, mu_bounds=(0.05, 1.0), eta_bounds=None) -> np.ndarray
             l1 = m + 0.5 * s * s + _log_mass(alpha - s, beta - s) - log_z
             ratio = s * s + _log_mass(alpha - 2.0 * s, beta - 2.0 * s) + log_z \
                 - 2.0 * _log_mass(alpha - s, beta - s)  # ln(E e^{2u} / (E e^u)^2)
-            out[k] = math.exp(l1) * math.sqrt(max(math.expm1(ratio), 0.0))
+            # in logs: a wide law's std overflows a float (s > ~37 in ln eta): then inf
+            if not ratio > 0.0:
+                out[k] = 0.0
+                continue
+            log_em1 = math.log(math.expm1(ratio)) if ratio < 700.0 else (
+                ratio + math.log1p(-math.exp(-ratio)))  # ln(e^ratio - 1), either way exact
+            log_std = l1 + 0.5 * log_em1
+            out[k] = math.exp(log_std) if log_std < _LOG_FLOAT_MAX else math.inf
         else:
             lo, hi = mu_bounds
             x = m + s * _NODES
-            g = lo + (hi - lo) / (1.0 + np.exp(-x)) - (lo + (hi - lo) / (1.0 + math.exp(-m)))
+            with np.errstate(over="ignore"):  # e^-x = inf far out: the logistic is 0 there
+                g = lo + (hi - lo) / (1.0 + np.exp(-x)) - (lo + (hi - lo) / (1.0 + math.exp(-m)))
             mean = float(_WEIGHTS @ g)  # about g(m), so small s keeps its digits
             out[k] = math.sqrt(max(float(_WEIGHTS @ (g * g)) - mean * mean, 0.0))
     return out

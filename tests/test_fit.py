@@ -278,6 +278,12 @@ def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
         lo, hi = physical_interval(u, np.full(3, s), eta_bounds=box)
         np.testing.assert_allclose((hi - lo) / 4.0, jacobian_diag(u) * s, rtol=3 * s)
     assert physical_std(u, np.array([0.0, np.inf, 1.0]))[:2].tolist() == [0.0, math.inf]
+    # a wide law whose std is finite but past e^700, then past the largest float: the closed
+    # form in logs, then inf (it raised OverflowError)
+    s = 26.0
+    want_log = math.log(theta[0]) + s * s / 2 + 0.5 * (s * s + math.log1p(-math.exp(-s * s)))
+    assert math.log(physical_std(u, np.full(3, s))[0]) == pytest.approx(want_log, rel=1e-12)
+    assert physical_std(u, np.array([40.0, 40.0, 1.0]))[:2].tolist() == [math.inf, math.inf]
     # by sampling: the logit-normal, the truncated log-normal, the intervals' mass
     rng = np.random.default_rng(1)
     sigma = np.array([1.94, 3.0, 1.5])
@@ -934,3 +940,120 @@ def test_a_best_fit_that_misses_the_data_is_said_to_miss_it():
     assert claimed_modes(w, 0.3).tolist() == [False, False, True, True]
     assert claimed_modes(w, POOR_CHI2).tolist() == [False, False, True, True]
     assert not claimed_modes(w, 4.7).any() and not claimed_modes(w, float("nan")).any()
+
+
+def test_a_start_with_a_recent_lower_chi2_leads_even_when_it_was_not_simulated_since():
+    from inversion.finish import best_iterate, recent_mean
+    from inversion.fit import simulated_starts
+
+    nan = np.nan
+    # start 1 stopped after iteration 2 and was not simulated again (NaN): its last two
+    # measured chi2 (0.5, 0.4) beat start 0's last two (0.8, 0.7)
+    loss = np.array([[1.0, 0.5], [0.9, 0.4], [0.8, nan], [0.7, nan]])
+    np.testing.assert_allclose(recent_mean(loss, 2), [0.75, 0.45])
+    ds = xr_fit_record(loss)
+    s, it, u = best_iterate(ds, 2)
+    assert (s, it) == (1, 1) and u[1] == 1.0
+    # the stopped start leads: it is simulated again; one that trails is not
+    np.testing.assert_array_equal(simulated_starts(loss, [False, True], 2), [True, True])
+    np.testing.assert_array_equal(simulated_starts(loss[:, ::-1], [False, True], 2),
+                                  [True, False])
+    np.testing.assert_array_equal(simulated_starts(loss[:0], [False, False], 2), [True, True])
+
+
+def xr_fit_record(loss):
+    """A fit record of chi2 ``loss`` [I, S] with u = (start, iteration, 0)."""
+    import xarray as xr
+
+    n, s = loss.shape
+    u = np.stack(np.broadcast_arrays(np.arange(s)[None, :], np.arange(n)[:, None],
+                                     np.zeros((n, s))), -1).astype(float)
+    ds = xr.Dataset({"loss": (("iteration", "start"), loss),
+                     "u": (("iteration", "start", "parameter"), u)})
+    ds.attrs["completed_iterations"] = n
+    return ds
+
+
+class _Engine:
+    def adopt(self, states):
+        return {k: np.stack([s[k] for s in states]) for k in states[0]}
+
+
+class _BowlEvaluator:
+    """A stand-in for :class:`inversion.fit.Evaluator`: chi2 is a bowl in u (start 0's side)
+    or a plateau of 500 (start 1's side, u_0 = ln eta_a > 2), each member's state counts the
+    iterations it ran, and every call's members are kept."""
+
+    calls = []
+
+    def __init__(self, profile, base, spec, column=None):
+        self.spec, self.n_data, self.profile = spec, 20, profile
+        self.engine, self.chunk_wall = _Engine(), 0.0
+
+    def __call__(self, u, states=None, transient=1.0, progress=None):
+        u = np.asarray(u, float)
+        _BowlEvaluator.calls.append((u.copy(), None if states is None
+                                     else np.asarray(states["ran"]).copy()))
+        loss = np.where(u[:, 0] > 2.0, 500.0, 1.0 + np.sum((u + 3.0) ** 2, 1))
+        ran = np.zeros(len(u)) if states is None else states["ran"]
+        return loss, [None] * len(u), {"ran": ran + 1, "u": u}, np.zeros(len(u), np.int32)
+
+
+def test_a_stopped_start_that_trails_is_not_simulated_again(monkeypatch, tmp_path):
+    """Start 1 sits on a plateau (chi2 500) and stops after ``patience`` iterations; start 0
+    descends a bowl. From then on only start 0's members run; start 1's record is NaN there,
+    its iterate stays where it stopped, and the curvature batch starts from start 0's flow."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
+    _BowlEvaluator.calls = []
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((3.0, 1.0, 0.3), (60.0, 1.0, 0.3)), max_iter=6,
+                               patience=2, pairs=2, direction_slices=False, warm_start=True)
+    profile = load_default("front")
+    ds = fit(profile, base, spec, out=tmp_path / "fit.nc")
+    stopped = int(np.flatnonzero(ds["converged"].values[:, 1])[0])  # 0-based iteration
+    assert stopped == spec.patience and not ds["converged"].values[:, 0].any()
+    per = 2 * spec.pairs
+    sizes = [u.shape[0] for u, _ in _BowlEvaluator.calls[:spec.max_iter]]
+    assert sizes == [2 * per] * (stopped + 1) + [per] * (spec.max_iter - stopped - 1)
+    loss = ds["loss"].values
+    assert np.isfinite(loss[:, 0]).all() and np.isfinite(loss[: stopped + 1, 1]).all()
+    assert np.isnan(loss[stopped + 1:, 1]).all()
+    assert np.isnan(ds["sample_loss"].values[stopped + 1:, per:]).all()
+    assert (ds["u"].values[stopped + 1:, 1] == ds["u"].values[stopped, 1]).all()
+    assert int(ds.attrs["best_start"]) == 0
+    # the curvature batch continued start 0's flow, which ran every iteration
+    cur, ran = _BowlEvaluator.calls[spec.max_iter]
+    assert cur.shape[0] == 1 + 2 * spec.curvature_pairs
+    np.testing.assert_array_equal(ran, spec.max_iter)
+
+
+def test_parked_members_keep_their_states_and_simulated_ones_take_the_new():
+    from inversion.fit import _put, _take
+
+    class Padding:
+        def adopt(self, states):  # onto the largest table, as BatchEngine.adopt
+            k = max(s["table"].shape[0] for s in states)
+            return {"x": np.stack([s["x"] for s in states]),
+                    "table": np.stack([np.pad(s["table"], (0, k - s["table"].shape[0]),
+                                              constant_values=-1) for s in states])}
+
+    old = {"x": np.arange(4.0), "table": np.arange(12).reshape(4, 3)}
+    rows = np.array([1, 3])
+    assert _take(old, np.arange(4), 4) is old and _take(None, rows, 4) is None
+    np.testing.assert_array_equal(_take(old, rows, 4)["x"], [1.0, 3.0])
+    same = {"x": np.array([10.0, 30.0]), "table": np.full((2, 3), 7)}
+    got = _put(Padding(), old, rows, same, 4)  # one table size: written in place
+    np.testing.assert_array_equal(got["x"], [0.0, 10.0, 2.0, 30.0])
+    np.testing.assert_array_equal(np.asarray(got["table"])[[0, 2]], old["table"][[0, 2]])
+    assert (np.asarray(got["table"])[rows] == 7).all()
+    bigger = {"x": np.array([10.0, 30.0]), "table": np.full((2, 5), 7)}
+    got = _put(Padding(), old, rows, bigger, 4)  # a larger table: stacked onto it
+    assert got["table"].shape == (4, 5)
+    np.testing.assert_array_equal(got["x"], [0.0, 10.0, 2.0, 30.0])
+    np.testing.assert_array_equal(got["table"][0], [0, 1, 2, -1, -1])
+    cold = _put(Padding(), None, rows, same, 4)  # nothing parked yet: copies of a new one
+    np.testing.assert_array_equal(cold["x"], [10.0] * 4)
