@@ -1,8 +1,8 @@
 // One leapfrog step of the contact table as one XLA FFI custom call (CPU).
 //
 // The arithmetic of snowjax.forces.pair_law and of snowjax.step's leapfrog update, over the
-// owned slots of the [K, R] table (each pair once, in canonical order, its force added to both
-// ends). It differs from the XLA step only in rounding: the order of the per-disk sums, and
+// owned slots of the [K, R] table (each pair once, from its owner's end, with the values of the
+// XLA step's canonical order, its force added to both ends). It differs from the XLA step only in rounding: the order of the per-disk sums, and
 // reciprocals where the XLA step divides. Loops are branch-free so that GCC vectorises them.
 // tests/test_native.py checks both steps against each other; the layout: docs/PERFORMANCE.md.
 #include <pthread.h>
@@ -306,37 +306,35 @@ T Law(const Options& o, const T* par, int32_t step, int32_t n32, int32_t s0, int
       // indices as T (exact below 2^24 disks), so that every mask has the width of T
       const T fj = T(nb[i]);
       const bool valid = (fj < T(n32)) & (fj >= zero);
-      const bool first = (COMPACT ? RI[i] : T(i)) < fj;  // canonical order: the lower index is end a
-      // both ends' values loaded first, then ordered (a select of loaded values vectorises,
-      // a select of addresses would be a gather)
-      const T x_i = X[i], x_o = OX[i], y_i = Y[i], y_o = OY[i];
-      const T vx_i = VX[i], vx_o = OVX[i], vy_i = VY[i], vy_o = OVY[i];
-      const T w_i = W[i], w_o = OW[i], r_i = RAD[i], r_o = ORAD[i];
-      const T m_i = M[i], m_o = OMASS[i], mob_i = MOB[i], mob_o = OMOB[i];
-      const T xa = first ? x_i : x_o, xb = first ? x_o : x_i;
-      const T ya = first ? y_i : y_o, yb = first ? y_o : y_i;
-      T bx = xa - xb;
+      // The law runs from the owner's end (o: the other end). The XLA step's canonical order
+      // puts the lower index at end a; from the other end every difference and every vector
+      // built from one is exactly its negative (IEEE rounding is sign-symmetric: the minimum
+      // image's rint too), and every sum or product of the two ends' values is the same
+      // (commutative), so the canonical values are sgn times the owner's: bit for bit, with
+      // one sign instead of a select per value.
+      const bool first = (COMPACT ? RI[i] : T(i)) < fj;  // the owner is end a
+      const T sgn = first ? T(1) : T(-1);
+      T bx = X[i] - OX[i];
       bx = bx - L * std::rint(bx * inv_L);
-      const T by = ya - yb;
+      const T by = Y[i] - OY[i];
       // --- kinematics
       const T sq = bx * bx + by * by;
       const T root = std::sqrt(sq);
       const T dist = sq > eps2 ? root : eps;
       const T inv_dist = T(1) / dist;
       const T nx = bx * inv_dist, ny = by * inv_dist, tx = -ny, ty = nx;
-      const T ra = first ? r_i : r_o, rb = first ? r_o : r_i;
+      // here a and i name the owner's values, b and j the other end's
+      const T ra = RAD[i], rb = ORAD[i];
       const T overlap = (ra + rb) - dist;
       const T arm_i = ra - half * overlap, arm_j = rb - half * overlap;
-      const T wa = first ? w_i : w_o, wb = first ? w_o : w_i;
+      const T wa = W[i], wb = OW[i];
       const T spin = arm_i * wa + arm_j * wb;
-      const T vxa = first ? vx_i : vx_o, vxb = first ? vx_o : vx_i;
-      const T vya = first ? vy_i : vy_o, vyb = first ? vy_o : vy_i;
-      const T vrx = (vxa - vxb) - spin * tx;
-      const T vry = (vya - vyb) - spin * ty;
+      const T vrx = (VX[i] - OVX[i]) - spin * tx;
+      const T vry = (VY[i] - OVY[i]) - spin * ty;
       const T v_n = vrx * nx + vry * ny, v_t = vrx * tx + vry * ty;
       // --- linear contact
-      const T ma = first ? m_i : m_o, mb = first ? m_o : m_i;
-      const T mob_a = first ? mob_i : mob_o, mob_b = first ? mob_o : mob_i;  // 1 or 0
+      const T ma = M[i], mb = OMASS[i];
+      const T mob_a = MOB[i], mob_b = OMOB[i];  // 1 or 0
       const bool ground = mob_a * mob_b == zero;
       const bool touching = (overlap > zero) & valid;
       const T rmin = ra < rb ? ra : rb;
@@ -373,7 +371,7 @@ T Law(const Options& o, const T* par, int32_t step, int32_t n32, int32_t s0, int
       // --- parallel bond
       const T fb_n = HI2[i] - gk_n * v_n * dt;
       const T fb_s = HI3[i] - gk_s * v_t * dt;
-      const T m_b = HI4[i] - gk_rot * (wa - wb) * dt;
+      const T m_b = HI4[i] - gk_rot * (sgn * (wa - wb)) * dt;  // canonical: a's minus b's
       const T inv_rmin = T(1) / rmin, inv_area = half * inv_rmin;
       // R_b / I_b = 1.5 / R_b^2
       const T sigma = -fb_n * inv_area + mf * std::abs(m_b) * (T(1.5) * inv_rmin * inv_rmin);
@@ -406,17 +404,19 @@ T Law(const Options& o, const T* par, int32_t step, int32_t n32, int32_t s0, int
       const T f_normal = fn + kept * fb_n, f_shear = fs + kept * fb_s, m_now = kept * m_b;
       const T ratio = valid ? overlap * inv_rmin : zero;
       max_ratio = ratio > max_ratio ? ratio : max_ratio;
-      // the owner's share (row i, contiguous) here; the other end's in pass 2
+      // the owner's share (row i, contiguous) here; the other end's in pass 2. The bond's
+      // moment acts on end a as +m_now: on the owner as sgn m_now.
       const T fx_p = valid ? f_normal * nx + f_shear * tx : zero;
       const T fy_p = valid ? f_normal * ny + f_shear * ty : zero;
-      const T tq_a = valid ? -arm_i * f_shear + m_now : zero;
-      const T tq_b = valid ? -arm_j * f_shear - m_now : zero;
-      SX[i] += first ? fx_p : -fx_p;
-      SY[i] += first ? fy_p : -fy_p;
-      ST[i] += first ? tq_a : tq_b;
-      FX[i] = first ? -fx_p : fx_p;
-      FY[i] = first ? -fy_p : fy_p;
-      TA[i] = first ? tq_b : tq_a;
+      const T m_own = sgn * m_now;
+      const T tq_i = valid ? -arm_i * f_shear + m_own : zero;
+      const T tq_o = valid ? -arm_j * f_shear - m_own : zero;
+      SX[i] += fx_p;
+      SY[i] += fy_p;
+      ST[i] += tq_i;
+      FX[i] = -fx_p;
+      FY[i] = -fy_p;
+      TA[i] = tq_o;
   }
   return max_ratio;
 }
