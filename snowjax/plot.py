@@ -133,11 +133,15 @@ def plot_scenario_job(job, ds, out: Path):
 _SEED_STYLES = (("o", "-"), ("s", "--"), ("^", ":"), ("D", "-."))
 
 
-def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
+def plot_fig7(results: dict, out: Path, mode, failed: tuple = (), reasons=None) -> Path:
     """Fig 7 analogue: every packing seed in ``results`` (``ds.attrs["seed"]``, default 0) as
-    its own line, seed 0 solid. ``failed``: the Fig 7a Jobs that failed; each is drawn as a
-    cross on the axis at its mu_g, and its seed's line is broken there. A study with no
-    results gets a panel that says so."""
+    its own line, seed 0 solid. ``failed``: the Jobs that failed. A Fig 7a one is a cross on
+    the axis at its mu_g, and its seed's line is broken there; a Fig 7b one is a cross on the
+    time axis where it failed (``reasons``: {key: error text}, read for "at t = ... s"; t = 0
+    when unknown), labelled with its start and seed. A study with no results gets a panel that
+    says so."""
+    import re
+
     from .analysis import recording_mean_velocity
 
     def seed(ds):
@@ -145,6 +149,8 @@ def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     fig7a = {k: ds for k, ds in results.items() if k.startswith("fig7a_")}
+    failed_b = [j for j in failed if j.study == "fig7b"]
+    failed = tuple(j for j in failed if j.study == "fig7a")
     seeds = sorted({seed(ds) for ds in fig7a.values()} | {j.spec.seed for j in failed})
     marked = False
     for v_ini, color in ((0.0, "k"), (1.0, "r")):
@@ -166,13 +172,19 @@ def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
                 marked = True
     decays = sorted((ds.attrs["start_v_ini"], seed(ds), ds) for key, ds in results.items()
                     if key.startswith("fig7b_"))
-    starts = sorted({v for v, _, _ in decays})
-    decay_seeds = sorted({s for _, s, _ in decays})
+    starts = sorted({v for v, _, _ in decays} | {j.spec.start.v_ini for j in failed_b})
+    decay_seeds = sorted({s for _, s, _ in decays} | {j.spec.seed for j in failed_b})
     for v_ini, s, ds in decays:
         _, style = _SEED_STYLES[decay_seeds.index(s) % len(_SEED_STYLES)]
         b.plot(ds["time"], ds["mean_velocity"], ls=style, color=f"C{starts.index(v_ini)}",
                label=f"V_ini = {v_ini:g} m/s" + (f", seed {s}" if len(decay_seeds) > 1 else ""))
-    for ax, shown, name in ((a, fig7a or failed, "Fig 7a"), (b, decays, "Fig 7b")):
+    for j in failed_b:
+        m = re.search(r"at t = ([0-9.eE+-]+) s", (reasons or {}).get(j.key, ""))
+        t_fail = float(m.group(1)) if m else 0.0
+        b.plot([t_fail], [0.0], "x", color=f"C{starts.index(j.spec.start.v_ini)}", ms=9, mew=2,
+               clip_on=False, label=f"V_ini = {j.spec.start.v_ini:g} m/s, seed {j.spec.seed}: "
+               f"failed" + (f" at {t_fail:.1f} s (no result)" if m else " (no result)"))
+    for ax, shown, name in ((a, fig7a or failed, "Fig 7a"), (b, decays or failed_b, "Fig 7b")):
         if not shown:
             ax.text(0.5, 0.5, f"{name}: no results in this directory", ha="center", va="center",
                     transform=ax.transAxes)
@@ -183,7 +195,7 @@ def plot_fig7(results: dict, out: Path, mode, failed: tuple = ()) -> Path:
         a.set_xlabel("ground friction mu_g")
         a.set_ylabel("mean velocity over the recording [m/s]")
         a.legend(fontsize=7)
-    if decays:
+    if decays or failed_b:
         b.axhline(2.0, color="k", ls=":", label="paper: all decay to ~2 m/s")
         b.set_xlabel("time [s]")
         b.set_ylabel("mean velocity [m/s]")

@@ -413,7 +413,8 @@ def _reproduce(out, quick, only, progress, mode, log, batch_size, devices, seeds
     if any(k.startswith("fig7") for k in results) and (
             any(k.startswith("fig7") for k in ran) or not (out / "fig7.png").exists()):
         plot_fig7({k: ds for k, ds in results.items() if k.startswith("fig7")}, out, mode,
-                  failed=tuple(j for j in todo if j.key in failed and j.study == "fig7a"))
+                  failed=tuple(j for j in todo if j.key in failed and j.study.startswith("fig7")),
+                  reasons=failed)
     if "fig10_transition" in results and ("fig10_transition" in ran
                                           or not (out / "fig10.png").exists()):
         plot_fig10(results["fig10_transition"], results.get("scenario_1"), out, mode)

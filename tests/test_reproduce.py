@@ -353,6 +353,40 @@ def test_fig7_marks_a_failed_member_and_breaks_its_line(tmp_path, monkeypatch):
     assert "run failed (no result)" in [t.get_text() for t in ax.get_legend().get_texts()]
 
 
+def test_fig7_marks_a_failed_decay_where_it_failed(tmp_path, monkeypatch):
+    """A failed Fig 7b decay has no curve: it is a cross on the time axis at the time its
+    error names (t = 0 when it names none), in its start's colour, labelled with its seed."""
+    import matplotlib.figure
+    import xarray as xr
+
+    mode = _tiny_mode()
+    job = next(j for j in R.jobs(mode) if j.study == "fig7b")
+    bad = job._replace(key=job.key + "_seed1", spec=dataclasses.replace(job.spec, seed=1))
+    v = job.spec.start.v_ini
+    decays = {job.key: xr.Dataset({"mean_velocity": ("time", [v, 2.0])},
+                                  coords={"time": [0.0, 1.0]}, attrs={"start_v_ini": v})}
+    seen = {}
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, path, **kw: seen.setdefault("fig", self))
+    why = {bad.key: "failed at t = 14.21 s: runaway overlap"}
+    plot_fig7(decays, tmp_path, mode, failed=(bad,), reasons=why)
+    b = seen["fig"].axes[1]
+    curve = next(ln for ln in b.get_lines() if ln.get_label() == f"V_ini = {v:g} m/s, seed 0")
+    cross = next(ln for ln in b.get_lines() if ln.get_marker() == "x")
+    assert cross.get_label() == f"V_ini = {v:g} m/s, seed 1: failed at 14.2 s (no result)"
+    np.testing.assert_allclose(cross.get_xydata(), [[14.21, 0.0]])
+    assert cross.get_color() == curve.get_color()
+    seen.clear()  # only the failure, and no time in its error: still drawn, at t = 0
+    plot_fig7({}, tmp_path, mode, failed=(bad,), reasons={bad.key: "needs x, which has no "
+                                                          "result"})
+    b = seen["fig"].axes[1]
+    cross = next(ln for ln in b.get_lines() if ln.get_marker() == "x")
+    assert cross.get_label().endswith("seed 1: failed (no result)")
+    np.testing.assert_allclose(cross.get_xydata(), [[0.0, 0.0]])
+    assert "Fig 7a: no results in this directory" in [t.get_text()
+                                                       for t in seen["fig"].axes[0].texts]
+
+
 def test_seeds_repeat_every_job_and_the_table_gives_means_and_spreads(tmp_path):
     """``seeds=3``: each job runs with packing seeds 0, 1, 2 (other packings, so other
     results); table.csv's row is their mean with the standard deviation in ``*_spread``,
