@@ -40,13 +40,15 @@ READINGS: dict[str, tuple[str, ...]] = {
     "f": ("bonded_dashpot=linear+bond",),
     "c025": ("bond_moment_factor=0.25",),
     "c05d": ("bond_moment_factor=0.5", "params.stiffness_ratio=2"),
+    "g": ("ground_damping_mass=ball",),
 }
 """Reading name -> ``--set`` arguments: (a) bonds never re-form in the step they broke, (a10)
 formation checked every 10 steps, (c0)/(c05)/(c025) moment contribution factor 0 / 0.5 / 0.25,
 (d) ks/kn = 0.5 (kn/ks = 2), (e) PFC's automatic time step, (f) the dashpot of bonded contacts
 from linear plus bond stiffness; (c05d) the combination of (c05) and (d), the two single
-changes that slowed scenario 5. Reading (b), the measured <sigma>, needs
-:mod:`snowjax.sigma_loop`."""
+changes that slowed scenario 5; (g) the dashpot mass of a ground contact is the flowing
+disk's own (a wall's), not the harmonic mean with a fixed ground ball. Reading (b), the
+measured <sigma>, needs :mod:`snowjax.sigma_loop`."""
 
 LOOP_READINGS: dict[str, str] = {
     "b": "<sigma> measured in the steady flow, F_a and sigma_b iterated to it "
