@@ -149,8 +149,8 @@ def physical_std(u, u_std, mu_bounds=(0.05, 1.0), eta_bounds=None) -> np.ndarray
             ratio = s * s + _log_mass(alpha - 2.0 * s, beta - 2.0 * s) + log_z \
                 - 2.0 * _log_mass(alpha - s, beta - s)  # ln(E e^{2u} / (E e^u)^2)
             # in logs: a wide law's std overflows a float (s > ~37 in ln eta): then inf
-            if not ratio > 0.0:
-                out[k] = 0.0
+            if not ratio > 0.0:  # 0 (rounding) or NaN (kept, as before)
+                out[k] = 0.0 if ratio <= 0.0 else math.nan
                 continue
             log_em1 = math.log(math.expm1(ratio)) if ratio < 700.0 else (
                 ratio + math.log1p(-math.exp(-ratio)))  # ln(e^ratio - 1), either way exact
