@@ -438,7 +438,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             members = np.concatenate([plus, minus], 1).reshape(n_s * 2 * k_p, 3)
             # a stopped start is not simulated again unless it leads (see simulated_starts)
             run = simulated_starts(ds["loss"].values[:it], done, spec.patience)
-            rows = np.flatnonzero(np.repeat(run, 2 * k_p))
+            simulated = np.repeat(run, 2 * k_p)  # [members]
+            rows = np.flatnonzero(simulated)
             chunk0 = ev.chunk_wall
             prev = start_states if states is None else states
             run_losses, _, run_states, run_err = ev(
@@ -457,8 +458,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 else:
                     log(f"iteration {it + 1}: {int(np.count_nonzero(err))} member(s) failed; "
                         "their slots continue from a healthy member's flow")
-            ds["sample_u"].values[it] = np.where(np.repeat(run, 2 * k_p)[:, None], members,
-                                                 np.nan)
+            ds["sample_u"].values[it] = np.where(simulated[:, None], members, np.nan)
             ds["sample_loss"].values[it] = losses
             losses = losses.reshape(n_s, 2, k_p)
             failed = err.reshape(n_s, 2 * k_p).astype(bool).sum(1)
