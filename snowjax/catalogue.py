@@ -17,7 +17,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
-from .params import Config, Params
+from .params import Config, Params, check_settings
 from .scenarios import SCENARIOS
 from .setup import Start
 from .spec import RunSpec
@@ -104,15 +104,7 @@ def with_reading(mode: Mode, config: dict | None = None, params: dict | None = N
                      params={"stiffness_ratio": 2.0})
     """
     config, params = dict(config or {}), dict(params or {})
-    unknown = sorted(set(config) - set(Config.__dataclass_fields__)) + sorted(
-        f"params.{k}" for k in set(params) - set(Params._fields))
-    if unknown:
-        raise ValueError(f"unknown setting(s) {unknown}; Config fields: "
-                         f"{sorted(Config.__dataclass_fields__)}; Params fields: "
-                         f"{sorted(Params._fields)}")
-    taken = sorted({"bond_force", "bond_strength", "ground_friction"} & set(params))
-    if taken:
-        raise ValueError(f"params {taken} are set by each job (eta_a, eta_f, mu_g)")
+    check_settings(config, params)
     return dataclasses.replace(mode, config=mode.config.replace(**config),
                                params=mode.params._replace(**params))
 

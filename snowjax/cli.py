@@ -46,6 +46,20 @@ def host_devices(n: int) -> None:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 
+def with_settings(spec, items):
+    """``spec`` under the reading of ``--set`` items KEY=VALUE (Config or params.KEY fields);
+    ValueError for an unknown field or one that each run sets itself."""
+    from .params import check_settings
+    from .readings import parse_settings
+
+    cfg, par = parse_settings(items or [])
+    if "dtype" in cfg:
+        raise ValueError("--set dtype=...: give the precision with --dtype float32|float64")
+    check_settings(cfg, par)
+    return dataclasses.replace(spec, config=spec.config.replace(**cfg),
+                               params=spec.params._replace(**par))
+
+
 def _fail(msg: str) -> None:
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
@@ -73,6 +87,10 @@ def run(
                                    "finished run (an interrupted one is resumed without it)"),
     checkpoint_every: float = typer.Option(300.0, "--checkpoint-every", help="wall seconds "
                                            "between checkpoints (OUT.checkpoint)"),
+    settings: list[str] = typer.Option(None, "--set", help="a reading: KEY=VALUE for a Config "
+                                       "field (bond_moment_factor=0.5, bonded_dashpot=linear+"
+                                       "bond) or params.KEY=VALUE (params.stiffness_ratio=2); "
+                                       "repeatable; applied after the other options"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Run one flow to steady state, record 10 s and write the profiles as netCDF.
@@ -127,7 +145,7 @@ def run(
             changes.update(seed=seed, rule=rule, width=width)
         if scenario is None and from_file is None and (eta_a or eta_f or mu_g is not None):
             changes["name"] = "custom"
-        spec = dataclasses.replace(spec, **changes)
+        spec = with_settings(dataclasses.replace(spec, **changes), settings)
         _ = Start  # re-exported for --from specs
         result, ds = run_to_file(spec, out, progress=progress, overwrite=overwrite,
                                  checkpoint_every=checkpoint_every)
@@ -302,6 +320,10 @@ def sweep(
     fixed_batches: bool = typer.Option(False, "--fixed-batches", help="run fixed batches, "
                                        "each until its slowest member is done, instead of "
                                        "refilling a slot as soon as its member finishes"),
+    settings: list[str] = typer.Option(None, "--set", help="a reading, shared by every member: "
+                                       "KEY=VALUE for a Config field (bond_moment_factor=0.5) "
+                                       "or params.KEY=VALUE (params.stiffness_ratio=2); "
+                                       "repeatable; applied after the other options"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Sweep eta_a x eta_f x mu_g on one packing, batched; writes one Dataset with dimensions
@@ -333,7 +355,7 @@ def sweep(
             changes.update(t_min=t_min)
         if steady_window is not None:
             changes.update(steady_window=steady_window)
-        spec = dataclasses.replace(spec, **changes)
+        spec = with_settings(dataclasses.replace(spec, **changes), settings)
         if spec.steady_window < 2 * spec.record_interval:
             spec = dataclasses.replace(spec, steady_window=2 * spec.record_interval)
         from .rules import make_rule

@@ -30,6 +30,7 @@ __all__ = [
     "cohesion_from_eta",
     "eta_from_cohesion",
     "validate_params",
+    "check_settings",
     "ParameterError",
 ]
 
@@ -297,3 +298,27 @@ def validate_params(p: Params) -> None:
             continue
         if not math.isfinite(fv) or not ok(fv):
             raise ParameterError(f"Params.{name} must be {allowed}, got {v!r}")
+
+
+PER_MEMBER = ("bond_force", "bond_strength", "ground_friction")
+"""Params that each run sets from its own (eta_a, eta_f, mu_g), so no reading may set them."""
+
+
+def check_settings(config: dict, params: dict) -> None:
+    """Raise ValueError for a reading (``--set``) that names no Config or Params field, or a
+    Params field that each run sets itself (:data:`PER_MEMBER`).
+
+    Example::
+
+        check_settings({"bond_moment_factor": 0.5}, {"stiffness_ratio": 2.0})   # passes
+    """
+    unknown = sorted(set(config) - set(Config.__dataclass_fields__)) + sorted(
+        f"params.{k}" for k in set(params) - set(Params._fields))
+    if unknown:
+        raise ValueError(f"unknown setting(s) {unknown}; Config fields: "
+                         f"{sorted(Config.__dataclass_fields__)}; Params fields: "
+                         f"{sorted(Params._fields)}")
+    taken = sorted(set(PER_MEMBER) & set(params))
+    if taken:
+        raise ValueError(f"params {taken} are set by each job or member from its eta_a, "
+                         "eta_f, mu_g")

@@ -129,6 +129,10 @@ def test_plot_writes_png(quick_file, tmp_path):
         (["--rule", "fuzzy"], "unknown bond rule"),
         (["--time-step", "pfc-auto", "--dt", "1e-4"], "--dt needs --time-step fixed"),
         (["--time-step", "auto"], "time_step must be one of"),
+        (["--set", "bogus=1"], "unknown setting(s) ['bogus']"),
+        (["--set", "params.bond_force=3"], "set by each job or member"),
+        (["--set", "dtype=float64"], "give the precision with --dtype"),
+        (["--set", "bond_formation=sometimes"], "bond_formation must be one of"),
     ],
 )
 def test_cli_bad_input(args, needle, tmp_path):
@@ -137,6 +141,26 @@ def test_cli_bad_input(args, needle, tmp_path):
     assert res.exit_code == 2
     assert needle in res.output
     assert not (tmp_path / "x.nc").exists()
+
+
+def test_a_reading_given_with_set_reaches_the_run_spec(monkeypatch, tmp_path):
+    import snowjax.run as run_mod
+
+    seen = []
+
+    def capture(spec, out, **kw):
+        seen.append(spec)
+        raise run_mod.Done("captured")
+
+    monkeypatch.setattr(run_mod, "run_to_file", capture)
+    res = cli.invoke(app, ["run", "--scenario", "3", "--quick", "--out", str(tmp_path / "x.nc"),
+                           "--set", "bond_moment_factor=0.5", "--set",
+                           "params.stiffness_ratio=2", "--no-progress"])
+    assert res.exit_code == 0 and "captured" in res.output, res.output
+    (spec,) = seen
+    assert spec.config.bond_moment_factor == 0.5 and spec.params.stiffness_ratio == 2.0
+    # the scenario's own values and the quick column are kept
+    assert (spec.eta_a, spec.eta_f, spec.config.length) == (2.2, 0.9, 0.96)
 
 
 def test_interrupt_keeps_what_was_done(monkeypatch, tmp_path):

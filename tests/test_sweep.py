@@ -258,6 +258,21 @@ def test_sweep_command_writes_the_dataset_and_resumes_without_redoing(tmp_path, 
     assert res.exit_code == 2 and "different sweep" in res.output
 
 
+def test_sweep_set_gives_every_member_the_reading_and_a_resume_keeps_it(tmp_path,
+                                                                        monkeypatch):
+    from snowjax.io import read_dataset, spec_from_json
+
+    res = _cli(tmp_path, monkeypatch, "--max-batches", "1", "--set", "bond_moment_factor=0.5")
+    assert res.exit_code == 0, res.output
+    spec = spec_from_json(read_dataset(tmp_path / "sweep.nc").attrs["snowjax_spec"])
+    assert spec.config.bond_moment_factor == 0.5
+    # the file is this reading's: resuming it under the default reading is refused
+    res = _cli(tmp_path, monkeypatch)
+    assert res.exit_code == 2 and "different sweep" in res.output
+    res = _cli(tmp_path, monkeypatch, "--set", "params.ground_friction=0.1")
+    assert res.exit_code == 2 and "set by each job or member" in res.output
+
+
 TWO_DEVICES = textwrap.dedent("""
     import json, os, sys
     import jax
