@@ -55,8 +55,8 @@ def words(entries) -> str:
     """One cell: the regime (per seed where they differ), slip / surface mean +- std."""
     regs = [e[0] for e in entries]
     moving = [e for e in entries if e[0] not in ("stopped", "failed", "pending")]
-    flag = "" if all(e[3] == "complete" for e in entries) else " (" + ", ".join(
-        f"seed {k} {e[3]}" for k, e in enumerate(entries) if e[3] != "complete") + ")"
+    odd = [(k, e[3]) for k, e in enumerate(entries) if e[3] not in ("complete", e[0])]
+    flag = " (" + ", ".join(f"seed {k} {st}" for k, st in odd) + ")" if odd else ""
     if len(set(regs)) == 1:
         head = regs[0]
     else:
