@@ -26,8 +26,8 @@ import numpy as np
 
 from .analysis import V_STOPPED
 
-__all__ = ["READINGS", "LOOP_READINGS", "TOLERANCE", "parse_settings", "score_row",
-           "score_readings", "verdicts"]
+__all__ = ["READINGS", "LOOP_READINGS", "TOLERANCE", "parse_settings", "reading_of",
+           "score_row", "score_readings", "verdicts"]
 
 READINGS: dict[str, tuple[str, ...]] = {
     "baseline": (),
@@ -90,6 +90,28 @@ def parse_settings(items: list[str]) -> tuple[dict, dict]:
         else:
             cfg[key] = value
     return cfg, par
+
+
+def reading_of(spec) -> str:
+    """The ``--set`` words of the reading a RunSpec runs under: each Config or Params field
+    that some reading of :data:`READINGS` sets and ``spec`` holds away from its default; ""
+    under the defaults.
+
+    Example::
+
+        reading_of(RunSpec(config=Config(bond_moment_factor=0.5)))  # 'bond_moment_factor=0.5'
+    """
+    from .params import Config, Params
+
+    words = []
+    for key in sorted({item.partition("=")[0] for items in READINGS.values() for item in items}):
+        if key.startswith("params."):
+            now, default = getattr(spec.params, key[7:]), getattr(Params(), key[7:])
+        else:
+            now, default = getattr(spec.config, key), getattr(Config(), key)
+        if now != default:
+            words.append(f"{key}={now:g}" if isinstance(now, float) else f"{key}={now}")
+    return ", ".join(words)
 
 
 def _num(v) -> float:

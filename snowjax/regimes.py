@@ -123,7 +123,14 @@ def plot_sweep(ds: xr.Dataset, path, mu_g=None, compare: xr.Dataset | None = Non
     ax.set_title(f"regime map (mu_g = {g:g})", fontsize=9)
     rule = str(ds.attrs.get("rule"))
     width = f", width {ds.attrs.get('width')}" if rule == "smooth" else ""
-    fig.suptitle(f"snowjax sweep: rule {rule}{width}", fontsize=10)
+    reading = ""
+    if "snowjax_spec" in ds.attrs:
+        from .io import spec_from_json
+        from .readings import reading_of
+
+        reading = reading_of(spec_from_json(ds.attrs["snowjax_spec"]))
+    fig.suptitle(f"snowjax sweep: rule {rule}{width}; reading: {reading or 'the defaults'}",
+                 fontsize=10)
     from snowjax.plot import save_figure
 
     return save_figure(fig, path, dpi=110, tight=True)

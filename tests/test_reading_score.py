@@ -143,3 +143,18 @@ def test_each_scenario_gets_one_verdict_in_order_of_strength():
                    "scenario_2": "reproduced under reading c0",
                    "scenario_3": "within the seed spread",
                    "scenario_7": "unexplained by any reading tried (c0, a)"}
+
+
+def test_reading_of_names_each_reading_by_its_own_settings_and_the_defaults_by_none():
+    from snowjax.cli import with_settings
+    from snowjax.readings import READINGS, reading_of
+    from snowjax.spec import RunSpec
+
+    assert reading_of(RunSpec()) == ""
+    for name, items in READINGS.items():
+        words = reading_of(with_settings(RunSpec(), list(items)))
+        got = dict(w.split("=") for w in words.split(", ")) if words else {}
+        want = dict(i.split("=") for i in items)
+        assert got.keys() == want.keys(), name
+        for key in want:  # "0.5" and "0.5", "10" and "10", "ball" and "ball"
+            assert got[key] == want[key] or float(got[key]) == float(want[key]), (name, key)
