@@ -46,15 +46,17 @@ def host_devices(n: int) -> None:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 
-def with_settings(spec, items):
+def with_settings(spec, items, own=(("dtype", "--dtype float32|float64"),)):
     """``spec`` under the reading of ``--set`` items KEY=VALUE (Config or params.KEY fields);
-    ValueError for an unknown field or one that each run sets itself."""
+    ValueError for an unknown field, one that each run sets itself, or one that the command
+    has its own option for (``own``: (field, option) pairs)."""
     from .params import check_settings
     from .readings import parse_settings
 
     cfg, par = parse_settings(items or [])
-    if "dtype" in cfg:
-        raise ValueError("--set dtype=...: give the precision with --dtype float32|float64")
+    for key, option in own:
+        if key in cfg:
+            raise ValueError(f"--set {key}=...: give it with {option}")
     check_settings(cfg, par)
     return dataclasses.replace(spec, config=spec.config.replace(**cfg),
                                params=spec.params._replace(**par))
@@ -90,7 +92,8 @@ def run(
     settings: list[str] = typer.Option(None, "--set", help="a reading: KEY=VALUE for a Config "
                                        "field (bond_moment_factor=0.5, bonded_dashpot=linear+"
                                        "bond) or params.KEY=VALUE (params.stiffness_ratio=2); "
-                                       "repeatable; applied after the other options"),
+                                       "repeatable; dt, time_step and dtype have their own "
+                                       "options"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Run one flow to steady state, record 10 s and write the profiles as netCDF.
@@ -145,7 +148,9 @@ def run(
             changes.update(seed=seed, rule=rule, width=width)
         if scenario is None and from_file is None and (eta_a or eta_f or mu_g is not None):
             changes["name"] = "custom"
-        spec = with_settings(dataclasses.replace(spec, **changes), settings)
+        spec = with_settings(dataclasses.replace(spec, **changes), settings,
+                             own=(("dtype", "--dtype float32|float64"), ("dt", "--dt"),
+                                  ("time_step", "--time-step")))
         _ = Start  # re-exported for --from specs
         result, ds = run_to_file(spec, out, progress=progress, overwrite=overwrite,
                                  checkpoint_every=checkpoint_every)

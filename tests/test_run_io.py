@@ -131,7 +131,9 @@ def test_plot_writes_png(quick_file, tmp_path):
         (["--time-step", "auto"], "time_step must be one of"),
         (["--set", "bogus=1"], "unknown setting(s) ['bogus']"),
         (["--set", "params.bond_force=3"], "set by each job or member"),
-        (["--set", "dtype=float64"], "give the precision with --dtype"),
+        (["--set", "dtype=float64"], "--set dtype=...: give it with --dtype"),
+        (["--set", "time_step=pfc-auto"], "--set time_step=...: give it with --time-step"),
+        (["--set", "dt=5e-5"], "--set dt=...: give it with --dt"),
         (["--set", "bond_formation=sometimes"], "bond_formation must be one of"),
     ],
 )
