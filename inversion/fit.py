@@ -69,6 +69,7 @@ class FitSpec:
     max_iter: int = 15
     rel_tol: float = 0.02
     patience: int = 4
+    exclusion_margin: float = 25.0  # chi2; a start this far behind the leader stops (inf: never)
     spinup: float = 5.0  # s, first iteration
     relax: float = 1.0  # s, after each warm start
     average: float = 2.0  # s, averaging window of each profile
@@ -134,6 +135,9 @@ class FitSpec:
                 raise ValueError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         if self.spinup < 0:
             raise ValueError(f"fit: spinup must be >= 0, got {self.spinup}")
+        if not float(self.exclusion_margin) > 0:
+            raise ValueError(f"fit: exclusion_margin must be > 0 (inf: no start is excluded), "
+                             f"got {self.exclusion_margin}")
         if self.average < 2 * self.record_interval:
             raise ValueError("fit: average must span at least two record intervals")
         free = tuple(str(p) for p in self.free)
@@ -492,6 +496,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 recent = np.nanmin(hist[it + 1 - spec.patience:, s])
                 if not recent < best_before * (1.0 - spec.rel_tol):
                     done[s] = True
+            excluded = excluded_starts(ds["loss"].values[: it + 1],
+                                       ds["loss_std"].values[: it + 1],
+                                       spec.exclusion_margin) & ~done
+            done |= excluded
             ds["converged"].values[it] = done
             updates, opt_state = jax.vmap(opt.update)(jnp.asarray(g), opt_state, u)
             u = jnp.where(jnp.asarray(done)[:, None], u, optax.apply_updates(u, updates))
@@ -524,6 +532,12 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                  f"start {s}: not simulated") + f" at eta_a {th[s, 0]:.3g} eta_f "
                 f"{th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
                 for s in range(n_s)))
+            if excluded.any():
+                log(f"start(s) {', '.join(str(s) for s in np.flatnonzero(excluded))} stopped: "
+                    f"chi2 - 2 std above the leader's chi2 + 2 std by more than "
+                    f"{spec.exclusion_margin:g} in each of the last 2 iterations: the data "
+                    f"reject its iterate against the leader's by more than "
+                    f"{spec.exclusion_margin:g} in -2 ln L (docs/INVERSION.md, 'Stopping')")
             if done.all():
                 break
         chunk0 = ev.chunk_wall
@@ -616,6 +630,32 @@ def simulated_starts(loss, done, patience: int) -> np.ndarray:
     if np.isfinite(mean).any():
         run[int(np.nanargmin(mean))] = True
     return run
+
+
+def excluded_starts(loss, loss_std, margin: float, run: int = 2) -> np.ndarray:
+    """[S] bool, the starts the data reject against the leader: in each of the last ``run``
+    iterations of ``loss``, ``loss_std`` [I, S] (NaN: not simulated), the start's chi2 - 2 std
+    exceeds the chi2 + 2 std of that iteration's lowest start by more than ``margin``. Since
+    -2 ln L = K_eff chi2 with K_eff >= 1, a margin of 25 rejects the start's iterate at 5 sigma
+    at least, whatever the residuals' correlation.
+
+    Example::
+
+        excluded_starts([[1.0, 80.0], [0.9, 90.0]], [[0.1, 5.0], [0.1, 5.0]], 25.0)
+        # [False, True]
+    """
+    loss, std = np.asarray(loss, float), np.asarray(loss_std, float)
+    out = np.zeros(loss.shape[1], bool)
+    if loss.shape[0] < run or not math.isfinite(margin):
+        return out
+    out[:] = True
+    for row, row_std in zip(loss[-run:], std[-run:], strict=True):
+        if not np.isfinite(row).any():
+            return np.zeros_like(out)
+        lead = int(np.nanargmin(row))
+        with np.errstate(invalid="ignore"):
+            out &= row - 2.0 * row_std > row[lead] + 2.0 * row_std[lead] + margin
+    return out
 
 
 def _take(states, rows, size: int):

@@ -320,6 +320,7 @@ def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
     (dict(eta_bounds=(1.0, 0.1)), "eta_bounds must satisfy"),
     (dict(starts=((200.0, 1.0, 0.5),)), "inside eta_bounds"),
     (dict(free=("eta_a", "nu")), "free must be distinct names"),
+    (dict(exclusion_margin=0.0), "exclusion_margin must be > 0"),
 ])
 def test_fit_spec_rejects_bad_settings(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -1010,8 +1011,10 @@ def test_a_stopped_start_that_trails_is_not_simulated_again(monkeypatch, tmp_pat
     monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
     _BowlEvaluator.calls = []
     base, spec = small_fit_settings()
+    # the patience rule alone (the plateau is far behind: the exclusion would stop it sooner)
     spec = dataclasses.replace(spec, starts=((3.0, 1.0, 0.3), (60.0, 1.0, 0.3)), max_iter=6,
-                               patience=2, pairs=2, direction_slices=False, warm_start=True)
+                               patience=2, pairs=2, direction_slices=False, warm_start=True,
+                               exclusion_margin=math.inf)
     profile = load_default("front")
     ds = fit(profile, base, spec, out=tmp_path / "fit.nc")
     stopped = int(np.flatnonzero(ds["converged"].values[:, 1])[0])  # 0-based iteration
@@ -1029,6 +1032,55 @@ def test_a_stopped_start_that_trails_is_not_simulated_again(monkeypatch, tmp_pat
     cur, ran = _BowlEvaluator.calls[spec.max_iter]
     assert cur.shape[0] == 1 + 2 * spec.curvature_pairs
     np.testing.assert_array_equal(ran, spec.max_iter)
+
+
+def test_a_start_the_data_reject_against_the_leader_stops_after_two_iterations(monkeypatch,
+                                                                               tmp_path):
+    """The plateau start (chi2 500 against the bowl's ~30) is rejected in iterations 1 and 2
+    and stops there, before its patience (4) runs out; the bowl's start is never stopped."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
+    _BowlEvaluator.calls = []
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((3.0, 1.0, 0.3), (60.0, 1.0, 0.3)), max_iter=6,
+                               patience=4, pairs=2, direction_slices=False, warm_start=True)
+    lines = []
+    ds = fit(load_default("front"), base, spec, out=tmp_path / "fit.nc", log=lines.append)
+    loss = ds["loss"].values
+    assert loss[0, 1] - loss[0, 0] > spec.exclusion_margin  # rejected from the first iteration
+    np.testing.assert_array_equal(ds["converged"].values[:, 1], [0, 1, 1, 1, 1, 1])
+    assert not ds["converged"].values[:, 0].any()
+    per = 2 * spec.pairs
+    assert [u.shape[0] for u, _ in _BowlEvaluator.calls[:spec.max_iter]] == [2 * per] * 2 + \
+        [per] * 4
+    assert any(line.startswith("start(s) 1 stopped: chi2 - 2 std above") for line in lines)
+
+
+def test_a_start_is_excluded_only_when_every_recent_iteration_rejects_it():
+    from inversion.fit import excluded_starts
+
+    nan = np.nan
+    std = np.zeros((3, 3))
+    # start 1: 26 above the leader in both iterations; start 2: only in the last one
+    loss = np.array([[1.0, 27.5, 10.0], [1.0, 27.5, 30.0], [2.0, 28.5, 30.0]])
+    np.testing.assert_array_equal(excluded_starts(loss[:2], std[:2], 25.0), [0, 1, 0])
+    np.testing.assert_array_equal(excluded_starts(loss[1:], std[1:], 25.0), [0, 1, 1])
+    # the noise counts on both sides: 2 std of either start closes the 1.5 beyond the margin
+    np.testing.assert_array_equal(excluded_starts(loss[:2], std[:2] + [0.0, 0.8, 0.0], 25.0),
+                                  [0, 0, 0])
+    np.testing.assert_array_equal(excluded_starts(loss[:2], std[:2] + [0.8, 0.0, 0.0], 25.0),
+                                  [0, 0, 0])
+    # the lowest start leads, wherever it is; one iteration is not enough; inf: never
+    np.testing.assert_array_equal(excluded_starts(loss[::-1, ::-1], std, 5.0), [1, 1, 0])
+    assert not excluded_starts(loss[:1], std[:1], 25.0).any()
+    assert not excluded_starts(loss, std, math.inf).any()
+    # a start not simulated (NaN) is not judged; an iteration of no measurement judges nothing
+    np.testing.assert_array_equal(excluded_starts([[1.0, nan], [1.0, 40.0]], np.zeros((2, 2)),
+                                                  25.0), [0, 0])
+    assert not excluded_starts([[nan, nan], [1.0, 40.0]], np.zeros((2, 2)), 25.0).any()
 
 
 def test_parked_members_keep_their_states_and_simulated_ones_take_the_new():
