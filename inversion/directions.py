@@ -7,8 +7,8 @@ stores, with w_k > 0. Its value is v_k . u*, and its std is the largest of:
 - the data's, 1 / sqrt(w_k);
 - that plus the regression's placement of the minimum, v_k^T C v_k (``placement_covariance``,
   where the fitted bowl has one);
-- the spread of the starts' last iterates along v_k (the per-parameter ``*_std`` takes the
-  start spread the same way).
+- the spread of the starts' last iterates along v_k, over the starts the data do not reject
+  (``spread_start``; the per-parameter ``*_std`` takes the start spread the same way).
 
 Example::
 
@@ -76,6 +76,8 @@ def constrained_directions(ds) -> list[Direction]:
            if "placement_covariance" in ds else None)
     n = int(ds.attrs.get("completed_iterations", 0))
     last = np.asarray(ds["u"].values[n - 1], float) if n > 0 and "u" in ds else None
+    if last is not None and "spread_start" in ds:  # the starts the data do not reject
+        last = last[np.asarray(ds["spread_start"].values, bool)]
     out = []
     for k in np.argsort(-np.where(np.isfinite(w), w, -np.inf)):
         if not (np.isfinite(w[k]) and w[k] > 0):

@@ -98,6 +98,23 @@ def recent_mean(loss, patience: int) -> np.ndarray:
     return out
 
 
+def spread_starts(loss, patience: int, margin: float) -> np.ndarray:
+    """[S] bool, the starts whose last iterates make the start spread: those whose
+    :func:`recent_mean` chi2 lies within ``margin`` of the lowest. A start the data reject
+    (:func:`inversion.fit.excluded_starts`) has not converged to the misfit's valley, and where
+    it stopped says nothing about the fit's scatter.
+
+    Example::
+
+        spread_starts([[1.0, 80.0], [0.9, 90.0]], 2, 25.0)   # [True, False]
+    """
+    mean = recent_mean(loss, patience)
+    if not np.isfinite(mean).any():
+        return np.ones(mean.shape, bool)
+    with np.errstate(invalid="ignore"):
+        return mean <= np.nanmin(mean) + margin
+
+
 def best_iterate(ds: xr.Dataset, patience: int) -> tuple[int, int, np.ndarray]:
     """(start, iteration, u [3]) of the best iterate: the start with the lowest mean chi2 over
     its last ``patience`` measured iterations (:func:`recent_mean`), at its own lowest chi2."""
@@ -327,11 +344,16 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     jac = jacobian_diag(u_best, lo_hi)
     theta_best = to_physical(u_best, lo_hi)
     curv_std = physical_std(u_best, np.sqrt(var_u), lo_hi)  # not linearised (issue 15)
-    final_u = ds["u"].values[n - 1]
+    counted = spread_starts(ds["loss"].values[:n], spec.patience, spec.exclusion_margin)
+    final_u = ds["u"].values[n - 1][counted]
     spread = np.std(to_physical(final_u, lo_hi), axis=0, ddof=1) if final_u.shape[0] > 1 \
         else np.full(3, np.nan)
     std = np.fmax(curv_std, spread)
     ds = ds.assign({
+        "spread_start": (("start",), counted.astype(np.int8), {
+            "long_name": "1: the start's last iterate counts in the start spread (its recent "
+                         "mean chi2 within exclusion_margin of the best start's); 0: the data "
+                         "reject it"}),
         "hessian": (("parameter", "parameter_"), bowl.hessian,
                     {"long_name": "Hessian of chi2 in u (quadratic fit of the curvature batch)"}),
         "fisher_eigenvalues": (("mode",), _pad(w_f, fr.size, 3), {

@@ -1019,6 +1019,8 @@ def test_a_stopped_start_that_trails_is_not_simulated_again(monkeypatch, tmp_pat
     ds = fit(profile, base, spec, out=tmp_path / "fit.nc")
     stopped = int(np.flatnonzero(ds["converged"].values[:, 1])[0])  # 0-based iteration
     assert stopped == spec.patience and not ds["converged"].values[:, 0].any()
+    np.testing.assert_array_equal(ds["spread_start"].values, [1, 1])  # no margin: both count
+    assert float(ds["eta_a_start_spread"]) > 0
     per = 2 * spec.pairs
     sizes = [u.shape[0] for u, _ in _BowlEvaluator.calls[:spec.max_iter]]
     assert sizes == [2 * per] * (stopped + 1) + [per] * (spec.max_iter - stopped - 1)
@@ -1057,6 +1059,9 @@ def test_a_start_the_data_reject_against_the_leader_stops_after_two_iterations(m
     assert [u.shape[0] for u, _ in _BowlEvaluator.calls[:spec.max_iter]] == [2 * per] * 2 + \
         [per] * 4
     assert any(line.startswith("start(s) 1 stopped: chi2 - 2 std above") for line in lines)
+    # where the rejected start stopped is no scatter of the fit: one start is left, no spread
+    np.testing.assert_array_equal(ds["spread_start"].values, [1, 0])
+    assert all(np.isnan(float(ds[f"{p}_start_spread"])) for p in PARAMETERS)
 
 
 def test_a_start_is_excluded_only_when_every_recent_iteration_rejects_it():
@@ -1081,6 +1086,18 @@ def test_a_start_is_excluded_only_when_every_recent_iteration_rejects_it():
     np.testing.assert_array_equal(excluded_starts([[1.0, nan], [1.0, 40.0]], np.zeros((2, 2)),
                                                   25.0), [0, 0])
     assert not excluded_starts([[nan, nan], [1.0, 40.0]], np.zeros((2, 2)), 25.0).any()
+
+
+def test_the_start_spread_counts_the_starts_within_the_margin_of_the_best():
+    from inversion.finish import spread_starts
+
+    nan = np.nan
+    # recent means over 2 iterations: 1.0, 25.5 (within 25 of it), 30.0, and none
+    loss = np.array([[9.0, 25.0, 20.0, nan], [1.5, 26.0, 29.0, nan], [0.5, 25.0, 31.0, nan]])
+    np.testing.assert_array_equal(spread_starts(loss, 2, 25.0), [1, 1, 0, 0])
+    np.testing.assert_array_equal(spread_starts(loss, 3, 25.0), [1, 1, 1, 0])  # 20+29+31 / 3
+    np.testing.assert_array_equal(spread_starts(loss, 2, math.inf), [1, 1, 1, 0])
+    np.testing.assert_array_equal(spread_starts(loss[:, 3:], 2, 25.0), [1])  # nothing measured
 
 
 def test_parked_members_keep_their_states_and_simulated_ones_take_the_new():
