@@ -47,7 +47,8 @@ from inversion.uncertainty import (
 )
 from snowjax.plot import plot_fit
 
-__all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states",
+__all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "stalled_starts",
+           "excluded_starts",
            # re-exported from their own modules, for existing imports
            "PARAMETERS", "curvature_donor", "misfit_warning", "claimed_modes", "POOR_CHI2",
            "simulated_profile",
@@ -69,6 +70,7 @@ class FitSpec:
     max_iter: int = 15
     rel_tol: float = 0.02
     patience: int = 4
+    stop_sigma: float = 2.0  # an improvement within this many combined stds is none (0: off)
     exclusion_margin: float = 25.0  # chi2; a start this far behind the leader stops (inf: never)
     spinup: float = 5.0  # s, first iteration
     relax: float = 1.0  # s, after each warm start
@@ -135,6 +137,9 @@ class FitSpec:
                 raise ValueError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         if self.spinup < 0:
             raise ValueError(f"fit: spinup must be >= 0, got {self.spinup}")
+        if not 0 <= float(self.stop_sigma) < math.inf:
+            raise ValueError(f"fit: stop_sigma must be >= 0 and finite (0: the relative test "
+                             f"only), got {self.stop_sigma}")
         if not float(self.exclusion_margin) > 0:
             raise ValueError(f"fit: exclusion_margin must be > 0 (inf: no start is excluded), "
                              f"got {self.exclusion_margin}")
@@ -212,27 +217,47 @@ class Evaluator:
         one = self.engine.warm_state(ws)
         return self.engine.adopt([one] * int(batch))
 
+    def spin(self, u, states=None, seconds: float = 1.0):
+        """The final States and error codes of members u [B, 3] after ``seconds`` s of flow
+        from ``states`` (None: the spec's start), with no recording."""
+        from snowjax.rollout import Protocol, Record, rollout
+
+        protocol = Protocol(record_interval=self.spec.record_interval, record_duration=0.0,
+                            t_min=seconds, t_max=seconds, fixed=True, min_frames=0)
+        results = rollout(self.engine, self._members(u, states), protocol, Record(profiles=False),
+                          refill=False)
+        if any(r is None or r.status == "interrupted" for r in results):
+            raise KeyboardInterrupt("fit interrupted during a spin-up")
+        return (self.engine.adopt([r.state for r in results]),
+                np.array([r.error_code for r in results]))
+
+    def _members(self, u, states):
+        """:class:`snowjax.rollout.Member` s at u [B, 3], from ``states`` (None: the spec's)."""
+        from snowjax.rollout import Member
+
+        u = np.asarray(u, float)
+        theta = to_physical(u, self.spec.mu_bounds)
+        params = self.engine.params(theta[:, 0], theta[:, 1], theta[:, 2])
+        return [Member(dataclasses.replace(self.base, eta_a=float(theta[k, 0]),
+                                           eta_f=float(theta[k, 1]),
+                                           ground_friction=float(theta[k, 2])),
+                       jax.tree_util.tree_map(lambda v, k=k: v[k], params),
+                       start=None if states is None
+                       else jax.tree_util.tree_map(lambda x, k=k: x[k], states))
+                for k in range(u.shape[0])]
+
     def __call__(self, u, states=None, transient: float = 1.0, progress=None):
         """Losses [B] and profiles of members u [B, 3]; ``states``: batched States to start
         from (None: the spec's start). Returns (losses, profiles, final states, error codes).
 
         Every member runs ``transient`` s, then averages ``spec.average`` s, through
         :func:`snowjax.rollout.rollout` (one batch, a fixed protocol)."""
-        from snowjax.rollout import Member, Record, rollout
+        from snowjax.rollout import Record, rollout
 
         eng = self.engine
-        u = np.asarray(u, float)
-        b = u.shape[0]
-        theta = to_physical(u, self.spec.mu_bounds)
-        params = eng.params(theta[:, 0], theta[:, 1], theta[:, 2])
+        b = np.shape(u)[0]
         protocol = fit_protocol(self.spec, transient)
-        members = [Member(dataclasses.replace(self.base, eta_a=float(theta[k, 0]),
-                                              eta_f=float(theta[k, 1]),
-                                              ground_friction=float(theta[k, 2])),
-                          jax.tree_util.tree_map(lambda v, k=k: v[k], params),
-                          start=None if states is None
-                          else jax.tree_util.tree_map(lambda x, k=k: x[k], states))
-                   for k in range(b)]
+        members = self._members(u, states)
         n_chunks = protocol.transient_chunks + protocol.n_frames
         count = [0]
 
@@ -446,9 +471,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             rows = np.flatnonzero(simulated)
             chunk0 = ev.chunk_wall
             prev = start_states if states is None else states
-            run_losses, _, run_states, run_err = ev(
-                members[rows], _take(prev, rows, members.shape[0]),
-                spec.spinup if states is None else spec.relax)
+            from_, transient = _take(prev, rows, members.shape[0]), spec.relax
+            if states is None:
+                from_, transient = shared_spinup(ev, un, run, 2 * k_p, start_states, log, it)
+            run_losses, _, run_states, run_err = ev(members[rows], from_, transient)
             losses = np.full(members.shape[0], np.nan)
             losses[rows] = run_losses
             err = np.zeros(members.shape[0], np.asarray(run_err).dtype)
@@ -487,15 +513,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             ds["loss"].values[it], ds["loss_std"].values[it] = loss, loss_std
             ds["grad"].values[it], ds["grad_std"].values[it] = g, g_std
             ds["failed_members"].values[it] = failed
-            # stopping: no relative improvement of the best loss by rel_tol within patience
-            hist = ds["loss"].values[: it + 1]
-            for s in range(n_s):
-                if done[s] or it + 1 <= spec.patience:
-                    continue
-                best_before = np.nanmin(hist[: it + 1 - spec.patience, s])
-                recent = np.nanmin(hist[it + 1 - spec.patience:, s])
-                if not recent < best_before * (1.0 - spec.rel_tol):
-                    done[s] = True
+            # stopping: no improvement of the best loss within patience that beats rel_tol
+            # and the estimates' noise
+            done |= stalled_starts(ds["loss"].values[: it + 1], ds["loss_std"].values[: it + 1],
+                                   spec.patience, spec.rel_tol, spec.stop_sigma)
             excluded = excluded_starts(ds["loss"].values[: it + 1],
                                        ds["loss_std"].values[: it + 1],
                                        spec.exclusion_margin) & ~done
@@ -630,6 +651,59 @@ def simulated_starts(loss, done, patience: int) -> np.ndarray:
     if np.isfinite(mean).any():
         run[int(np.nanargmin(mean))] = True
     return run
+
+
+def shared_spinup(ev: Evaluator, u, run, per: int, states, log, it: int):
+    """(States, transient) for the members of the starts ``run`` [S] (``per`` each) of an
+    iteration with no flows of its own: each start's iterate u [S, 3] first runs ``spinup -
+    relax`` s from ``states`` (batched, one per member; None: the spec's start), then every
+    member continues from its start's flow for ``relax`` s at its own parameters, as in every
+    later iteration. So a member still runs ``spinup`` s before its average, most of it in one
+    member per start instead of ``per``. Without ``warm_start`` (the flow's history is part of
+    the protocol), with ``spinup <= relax``, or when a start's flow fails, every member spins
+    up on its own: (its ``states``, ``spinup``)."""
+    spec = ev.spec
+    rows = np.flatnonzero(np.repeat(run, per))
+    own = _take(states, rows, run.size * per), spec.spinup
+    if not spec.warm_start or spec.spinup <= spec.relax:
+        return own
+    first = np.flatnonzero(run) * per
+    centres, err = ev.spin(np.asarray(u)[run], _take(states, first, run.size * per),
+                           spec.spinup - spec.relax)
+    if np.asarray(err).any():
+        log(f"iteration {it + 1}: the spin-up of start(s) "
+            f"{', '.join(str(s) for s in np.flatnonzero(run)[np.asarray(err) != 0])} failed; "
+            f"every member spins up {spec.spinup:g} s on its own")
+        return own
+    return jax.tree_util.tree_map(lambda x: x[np.repeat(np.arange(first.size), per)],
+                                  centres), spec.relax
+
+
+def stalled_starts(loss, loss_std, patience: int, rel_tol: float, sigma: float) -> np.ndarray:
+    """[S] bool, the starts whose last ``patience`` iterations of ``loss``, ``loss_std`` [I, S]
+    (NaN: not simulated) did not improve on their earlier best: the recent best chi2 is not
+    below the earlier best by ``rel_tol`` (relative), or not by ``sigma`` times the two
+    estimates' combined standard error (0: the relative test only). An improvement the noise
+    does not resolve is no evidence that the start still descends.
+
+    Example::
+
+        stalled_starts([[2.1], [1.2], [1.5], [1.3], [1.0]], [[0.6], [1.1], [1.2], [0.4], [0.3]],
+                       4, 0.02, 2.0)  # [True]: 2.1 -> 1.0 is within 2 * 0.67
+    """
+    loss, std = np.asarray(loss, float), np.asarray(loss_std, float)
+    out = np.zeros(loss.shape[1], bool)
+    if loss.shape[0] <= patience:
+        return out
+    for s in range(loss.shape[1]):
+        before, recent = loss[:-patience, s], loss[-patience:, s]
+        if not (np.isfinite(before).any() and np.isfinite(recent).any()):
+            continue
+        b, r = int(np.nanargmin(before)), int(np.nanargmin(recent))
+        noise = sigma * math.hypot(std[b, s], std[loss.shape[0] - patience + r, s])
+        out[s] = not recent[r] < before[b] * (1.0 - rel_tol) or (
+            sigma > 0 and math.isfinite(noise) and not recent[r] < before[b] - noise)
+    return out
 
 
 def excluded_starts(loss, loss_std, margin: float, run: int = 2) -> np.ndarray:

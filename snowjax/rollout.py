@@ -71,7 +71,8 @@ class Protocol:
         (counted from the member's start).
       steady_window, steady_tolerance: the plateau test (:func:`steady_state`).
       fixed: True: the transient is exactly ``t_max`` (no test; status "complete").
-      min_frames: the fewest snapshots recorded.
+      min_frames: the fewest snapshots recorded (0, with ``record_duration`` 0 and ``fixed``:
+        none; the member ends with its transient).
 
     Example::
 
@@ -426,6 +427,7 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                     elapsed = t - b.t0
                     if protocol.fixed:
                         b.recording = b.chunks >= protocol.transient_chunks
+                        done = b.recording and n_frames == 0  # a transient only
                     elif elapsed + 1e-9 >= protocol.t_min:
                         st = steady_state(b.times, np.asarray(b.series)[:, 0],
                                           window=protocol.steady_window,

@@ -321,6 +321,8 @@ def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
     (dict(starts=((200.0, 1.0, 0.5),)), "inside eta_bounds"),
     (dict(free=("eta_a", "nu")), "free must be distinct names"),
     (dict(exclusion_margin=0.0), "exclusion_margin must be > 0"),
+    (dict(stop_sigma=-1.0), "stop_sigma must be >= 0 and finite"),
+    (dict(stop_sigma=math.inf), "stop_sigma must be >= 0 and finite"),
 ])
 def test_fit_spec_rejects_bad_settings(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -765,6 +767,30 @@ def test_fit_from_a_stored_state_starts_in_that_flow_and_records_it(flowing_stat
         fit(prof, base, spec, out=out)
 
 
+def test_a_spin_up_is_the_flow_without_its_recording(flowing_state):
+    """:meth:`Evaluator.spin` ends where a member's evaluation of the same length ends (the
+    recording does not touch the flow), after exactly its seconds, and two spin-ups in a row
+    are one of their summed length."""
+    from inversion.fit import Evaluator
+    from inversion.profiles import load_default
+
+    base, spec, ws, _ = flowing_state
+    spec = dataclasses.replace(spec, record_interval=0.01, average=0.02)
+    ev = Evaluator(load_default("front"), base, spec)
+    u = to_unconstrained(np.array([[0.5, 2.0, 0.3], [2.0, 0.5, 0.6]]))
+    states = ev.warm_states(ws, 2)
+    _, _, evaluated, _ = ev(u, states, transient=0.03)
+    spun, err = ev.spin(u, states, 0.05)
+    twice = ev.spin(u, ev.spin(u, states, 0.02)[0], 0.03)[0]
+    assert not np.asarray(err).any()
+    np.testing.assert_allclose(np.asarray(spun.time), ws.time + 0.05, rtol=0,
+                               atol=0.5 * base.config.dt)
+    for other in (evaluated, twice):
+        np.testing.assert_array_equal(np.asarray(other.position), np.asarray(spun.position))
+        np.testing.assert_array_equal(np.asarray(other.velocity), np.asarray(spun.velocity))
+    assert np.ptp(np.asarray(spun.position)[:, :, 0], axis=0).max() > 0  # two flows
+
+
 def test_a_file_without_a_final_state_is_refused_clearly(tmp_path):
     import xarray as xr
 
@@ -986,15 +1012,27 @@ class _BowlEvaluator:
     iterations it ran, and every call's members are kept."""
 
     calls = []
+    spins = []  # (u, states, seconds) of each spin-up
+    transients = []  # of each call
+    fail_spin = False  # True: the plateau side's spin-up fails
 
     def __init__(self, profile, base, spec, column=None):
         self.spec, self.n_data, self.profile = spec, 20, profile
         self.engine, self.chunk_wall = _Engine(), 0.0
 
+    def spin(self, u, states=None, seconds=1.0):
+        u = np.asarray(u, float)
+        _BowlEvaluator.spins.append((u.copy(), states, seconds))
+        ran = np.zeros(len(u)) if states is None else states["ran"]
+        err = (u[:, 0] > 2.0).astype(np.int32) if _BowlEvaluator.fail_spin else np.zeros(
+            len(u), np.int32)
+        return {"ran": ran, "u": u}, err
+
     def __call__(self, u, states=None, transient=1.0, progress=None):
         u = np.asarray(u, float)
         _BowlEvaluator.calls.append((u.copy(), None if states is None
                                      else np.asarray(states["ran"]).copy()))
+        _BowlEvaluator.transients.append((transient, states))
         loss = np.where(u[:, 0] > 2.0, 500.0, 1.0 + np.sum((u + 3.0) ** 2, 1))
         ran = np.zeros(len(u)) if states is None else states["ran"]
         return loss, [None] * len(u), {"ran": ran + 1, "u": u}, np.zeros(len(u), np.int32)
@@ -1126,3 +1164,72 @@ def test_parked_members_keep_their_states_and_simulated_ones_take_the_new():
     np.testing.assert_array_equal(got["table"][0], [0, 1, 2, -1, -1])
     cold = _put(Padding(), None, rows, same, 4)  # nothing parked yet: copies of a new one
     np.testing.assert_array_equal(cold["x"], [10.0] * 4)
+
+
+def test_the_first_iteration_spins_up_each_start_once_then_relaxes_its_members(monkeypatch,
+                                                                              tmp_path):
+    """With warm starts, iteration 1 runs each start's iterate ``spinup - relax`` s (one
+    member per start), then every member ``relax`` s from its start's flow at its own
+    parameters, as later iterations do. Without warm starts, or when a start's spin-up fails,
+    every member spins up ``spinup`` s on its own."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((0.1, 1.0, 0.3), (60.0, 1.0, 0.3)), max_iter=2,
+                               pairs=2, direction_slices=False, warm_start=True, spinup=3.0,
+                               relax=1.0)
+    per, starts_u = 2 * spec.pairs, to_unconstrained(np.array(spec.starts))
+
+    fits = iter(range(4))
+
+    def one_fit(spec, fail=False):
+        _BowlEvaluator.calls, _BowlEvaluator.spins, _BowlEvaluator.transients = [], [], []
+        _BowlEvaluator.fail_spin, lines = fail, []
+        fit(load_default("front"), base, spec, out=tmp_path / f"fit{next(fits)}.nc",
+            log=lines.append)
+        return lines
+
+    one_fit(spec)
+    [(centres, _, seconds)] = _BowlEvaluator.spins
+    np.testing.assert_allclose(centres, starts_u)
+    assert seconds == pytest.approx(spec.spinup - spec.relax)
+    transient, states = _BowlEvaluator.transients[0]
+    assert transient == spec.relax
+    np.testing.assert_allclose(states["u"], np.repeat(starts_u, per, axis=0))  # its start's flow
+    assert [t for t, _ in _BowlEvaluator.transients[1:spec.max_iter]] == [spec.relax]
+    # the flow's history is the protocol: each member spins up on its own
+    one_fit(dataclasses.replace(spec, warm_start=False))
+    assert not _BowlEvaluator.spins
+    assert [t for t, _ in _BowlEvaluator.transients[:spec.max_iter]] == [spec.spinup] * 2
+    one_fit(dataclasses.replace(spec, relax=spec.spinup))  # nothing to share
+    assert not _BowlEvaluator.spins and _BowlEvaluator.transients[0][0] == spec.spinup
+    lines = one_fit(spec, fail=True)
+    assert len(_BowlEvaluator.spins) == 1
+    transient, states = _BowlEvaluator.transients[0]
+    assert transient == spec.spinup and states is None  # the spec's start, each member alone
+    assert "iteration 1: the spin-up of start(s) 1 failed; every member spins up 3 s on its " \
+           "own" in lines
+
+
+def test_a_start_stalls_when_its_recent_improvement_is_within_the_noise():
+    from inversion.fit import stalled_starts
+
+    # the tail fit's start 0 (session 32): 2.09 +- 0.63, then 1.04 +- 0.33 at best in the next
+    # four; 1.05 is within 2 x 0.71 of noise
+    tail = np.array([[2.089], [1.232], [1.504], [1.298], [1.036]])
+    tail_std = np.array([[0.631], [1.071], [1.201], [0.380], [0.329]])
+    assert stalled_starts(tail, tail_std, 4, 0.02, 2.0).all()
+    assert not stalled_starts(tail, tail_std, 4, 0.02, 0.0).any()  # the relative test only
+    assert not stalled_starts(tail, tail_std / 2, 4, 0.02, 2.0).any()  # resolved at half noise
+    assert not stalled_starts(tail[:4], tail_std[:4], 4, 0.02, 2.0).any()  # patience not run
+    # a resolved but tiny relative improvement stalls; an unknown noise (NaN) is not judged
+    assert stalled_starts([[1.0], [0.99]], [[1e-4], [1e-4]], 1, 0.02, 2.0).all()
+    assert not stalled_starts([[1.0], [0.5]], [[np.nan], [0.1]], 1, 0.02, 2.0).any()
+    # the best recent iterate against the best earlier one, each with its own noise, per start;
+    # a start not simulated since (NaN) is not judged
+    loss = np.array([[3.0, 3.0, 1.0], [2.0, 2.9, np.nan], [2.5, 2.8, np.nan]])
+    std = np.array([[0.1, 0.1, 0.1], [0.1, 0.1, np.nan], [3.0, 0.1, np.nan]])
+    np.testing.assert_array_equal(stalled_starts(loss, std, 2, 0.02, 2.0), [0, 1, 0])
