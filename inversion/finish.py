@@ -138,6 +138,8 @@ class Bowl:
       hessian_free: [F, F] H's free block.
       placement: [F, F] covariance of the fitted minimum (inf where H is not positive definite).
       polished: whether u_best is the fitted minimum.
+      shortfall: how many finite samples short of the quadratic's coefficients the batch fell
+        (0: fitted; else H is zero and every direction unconstrained).
     """
 
     u_best: np.ndarray
@@ -147,6 +149,7 @@ class Bowl:
     hessian_free: np.ndarray
     placement: np.ndarray
     polished: bool
+    shortfall: int = 0
 
 
 def fit_bowl(ds: xr.Dataset, spec, u_best, d, losses) -> Bowl:
@@ -163,6 +166,11 @@ def fit_bowl(ds: xr.Dataset, spec, u_best, d, losses) -> Bowl:
     d = np.concatenate([d, su[near] - u_best])
     losses_all = np.concatenate([losses, sl[near]])
     ok = np.isfinite(losses_all)
+    shortfall = max(0, 1 + fr.size + fr.size * (fr.size + 1) // 2 - int(ok.sum()))
+    if shortfall:  # failed members, or too few samples near u*: no bowl to fit
+        h_none = np.zeros((3, 3))
+        return Bowl(u_best.copy(), d, losses_all, h_none, h_none[np.ix_(fr, fr)],
+                    np.full((fr.size, fr.size), np.inf), False, shortfall)
     _, _, h_free = quadratic_hessian(d[ok][:, fr], losses_all[ok])  # the free block only
     # where the fitted quadratic has its minimum, and how well the noisy samples place it
     if np.all(np.linalg.eigvalsh(h_free) > 0):
@@ -317,6 +325,13 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     losses, profiles, _, _ = evaluate(u_best[None, :] + d)
     bowl = fit_bowl(ds, spec, u_best, d, losses)
     u_best, cov_loc, fr = bowl.u_best, bowl.placement, np.flatnonzero(spec.mask)
+    if bowl.shortfall:
+        n_ok = int(np.isfinite(bowl.losses).sum())
+        log(f"curvature: {n_ok} finite samples near u* ({int(np.isfinite(losses).sum())} of "
+            f"the batch's {losses.size}, the rest from the iterations) for the quadratic's "
+            f"{n_ok + bowl.shortfall} coefficients: no bowl is fitted and every direction is "
+            "reported unconstrained (a larger FitSpec.curvature_pairs; --redo-curvature "
+            "reruns the batch)")
     chi2 = float(losses[0])
     # the Fisher information counts the independent points the residuals hold: a smooth
     # misfit of K bins (neighbours correlated) carries K_eff << K (docs/INVERSION.md)

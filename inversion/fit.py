@@ -137,6 +137,8 @@ class FitSpec:
                 raise ValueError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         if self.spinup < 0:
             raise ValueError(f"fit: spinup must be >= 0, got {self.spinup}")
+        if not (isinstance(self.seed, int | np.integer) and self.seed >= 0):
+            raise ValueError(f"fit: seed must be an integer >= 0, got {self.seed}")
         if not 0 <= float(self.stop_sigma) < math.inf:
             raise ValueError(f"fit: stop_sigma must be >= 0 and finite (0: the relative test "
                              f"only), got {self.stop_sigma}")

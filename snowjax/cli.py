@@ -448,6 +448,8 @@ def fit(
     smoothing: float = typer.Option(None, "--smoothing", help="Gaussian smoothing in ln eta / "
                                     "logit mu_g units"),
     seed: int = typer.Option(0, "--seed", help="packing seed"),
+    noise_seed: int = typer.Option(None, "--noise-seed", help="seed of the smoothing draws "
+                                   "(default 0); another seed is another run of the same fit"),
     height_mode: str = typer.Option("absolute", "--height-mode", help="absolute | normalised"),
     devices: int = typer.Option(2, "--cpu-devices", help="split each batch over this many host "
                                 "CPU devices (0: as configured by XLA_FLAGS)"),
@@ -518,7 +520,8 @@ def fit(
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
         for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
                         ("spinup", spinup), ("relax", relax), ("average", average),
-                        ("ad_window", ad_window), ("ad_windows", ad_windows)):
+                        ("ad_window", ad_window), ("ad_windows", ad_windows),
+                        ("seed", noise_seed)):
             if v is not None:
                 changes[name] = v
         spec = dataclasses.replace(spec, **changes)

@@ -673,6 +673,7 @@ def test_plot_command_draws_a_fit_file(twin, tmp_path):
     (["front", "--scan", "0.3,0.3"], "a point is 'eta_a,eta_f,mu_g'"),
     (["front", "--scan", "1,1,0.4;1,1,0.5;1,1,1.4"], "scan point mu_g 1.4 must lie"),
     (["front", "--relax", "0"], "relax must be > 0, got 0"),
+    (["front", "--noise-seed", "-1"], "seed must be an integer >= 0, got -1"),
     (["front", "--average", "0.01"], "average must span at least two record intervals"),
 ])
 def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
@@ -905,12 +906,13 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(run_file, tmp_path):
     assert prof.provenance.startswith("simulation, not field data")
     assert dict(prof.extra)["truth_mu_g"] == "0.5"
     res = cli.invoke(app, ["fit", str(truth), "--out", str(tmp_path / "fit.nc"),
-                           *QUICK_CLI_FIT, "--relax", "0.4", "--average", "0.6"])
+                           *QUICK_CLI_FIT, "--relax", "0.4", "--average", "0.6",
+                           "--noise-seed", "3"])
     assert res.exit_code == 0, res.output
     assert "dropped" in res.output
     fitted = read_dataset(tmp_path / "fit.nc")
     spec = json.loads(fitted.attrs["snowjax_fit"])
-    assert (spec["relax"], spec["average"]) == (0.4, 0.6)  # the protocol the options set
+    assert (spec["relax"], spec["average"], spec["seed"]) == (0.4, 0.6, 3)  # as the options set
     assert fitted.attrs["profile_provenance"].startswith("simulation, not field data")
     assert fitted.attrs["profile_truth_mu_g"] == "0.5"
     assert int(fitted.attrs["completed_iterations"]) == 1
@@ -1233,3 +1235,34 @@ def test_a_start_stalls_when_its_recent_improvement_is_within_the_noise():
     loss = np.array([[3.0, 3.0, 1.0], [2.0, 2.9, np.nan], [2.5, 2.8, np.nan]])
     std = np.array([[0.1, 0.1, 0.1], [0.1, 0.1, np.nan], [3.0, 0.1, np.nan]])
     np.testing.assert_array_equal(stalled_starts(loss, std, 2, 0.02, 2.0), [0, 1, 0])
+
+
+def test_a_curvature_batch_short_of_samples_fits_no_bowl_and_claims_nothing():
+    """Three free parameters need 10 finite samples for the quadratic; with 9 (a failed member,
+    or the iterations' samples outside the radius) the bowl is not fitted: H is zero (so every
+    direction is unconstrained), the placement infinite, and u* stays. With 10 the known bowl
+    comes back."""
+    import xarray as xr
+
+    from inversion.finish import fit_bowl
+
+    spec = FitSpec()
+    rng = np.random.default_rng(4)
+    h_true = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    d = rng.normal(scale=0.3, size=(10, 3))
+    loss = 1.0 + 0.5 * np.einsum("mi,ij,mj->m", d, h_true, d)
+    far = xr.Dataset({"sample_u": (("iteration", "member", "parameter"), np.full((1, 2, 3), 9.0)),
+                      "sample_loss": (("iteration", "member"), np.ones((1, 2)))})
+    far.attrs["completed_iterations"] = 1  # its samples lie outside the radius of u* = 0
+    u0 = np.zeros(3)
+    good = fit_bowl(far, spec, u0, d, loss)
+    assert good.shortfall == 0
+    np.testing.assert_allclose(good.hessian, h_true, atol=1e-9)
+    for short in (fit_bowl(far, spec, u0, d[:9], loss[:9]),
+                  fit_bowl(far, spec, u0, d, np.where(np.arange(10) == 3, np.nan, loss))):
+        assert short.shortfall == 1 and not short.polished
+        assert not short.hessian.any() and np.isinf(short.placement).all()
+        np.testing.assert_array_equal(short.u_best, u0)
+    near = far.copy(deep=True)
+    near["sample_u"].values[:] = 0.1  # two samples of the iterations inside the radius
+    assert fit_bowl(near, spec, u0, d[:9], loss[:9]).shortfall == 0
