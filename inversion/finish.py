@@ -78,9 +78,9 @@ def claimed_modes(eigenvalues, chi2: float) -> np.ndarray:
 
 
 def curvature_donor(last_losses, start: int, per: int) -> int:
-    """The member (index into the last iteration's batch, ``per`` members per start) whose
-    state every curvature member continues from: ``start``'s member with the lowest finite
-    chi2 in the last iteration (its first member if none is finite)."""
+    """The member (index into one iteration's batch, ``per`` members per start) whose state
+    every curvature member continues from: ``start``'s member with the lowest finite chi2 in
+    that iteration, the start's best (its first member if none is finite)."""
     last = np.asarray(last_losses, float).reshape(-1, per)[start]
     ok = np.isfinite(last)
     return start * per + (int(np.argmin(np.where(ok, last, np.inf))) if ok.any() else 0)
@@ -292,7 +292,8 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
       ds: the fit's Dataset after its iterations (``completed_iterations`` of them).
       ev: the fit's :class:`inversion.fit.Evaluator`.
       spec: its :class:`inversion.fit.FitSpec`.
-      states: batched States of the last iteration (None: every batch starts from ``initial``).
+      states: batched States of each start's best iteration, its members' flows where its
+        chi2 was lowest (None: every batch starts from ``initial``).
       log: a function of one string.
       initial: the warm state every member starts from when ``states`` is None (None: cold).
     """
@@ -305,14 +306,13 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     d = np.concatenate([np.zeros((1, 3)), spec.curvature_step * eps,
                         -spec.curvature_step * eps])
     # warm start every curvature member from one state: the best start's member that fitted
-    # best in the last iteration. One common state (not each slot's own) keeps the batch's
-    # differences due to the parameters, and a slot whose flow stopped or failed is not
-    # carried on (a stopped cohesive plug stays stopped: that was chi2's floor in a tail fit)
-    # (its last measured iteration: a stopped start that no longer led was not simulated)
+    # best in its best iteration (u*'s own flows). One common state (not each slot's own)
+    # keeps the batch's differences due to the parameters, and a slot whose flow stopped or
+    # failed is not carried on (a stopped cohesive plug stays stopped: that was chi2's floor
+    # in a tail fit); nor is a flow that left u*'s regime in later iterations (a tail fit's
+    # last flows at chi2 5.4 stayed there at u*, whose own had 0.88)
     per = 2 * spec.pairs
-    sampled = np.isfinite(ds["sample_loss"].values[:n, s_best * per:(s_best + 1) * per])
-    last = int(np.flatnonzero(sampled.any(1))[-1]) if sampled.any() else n - 1
-    donor = None if states is None else curvature_donor(ds["sample_loss"].values[last],
+    donor = None if states is None else curvature_donor(ds["sample_loss"].values[it_best],
                                                         s_best, per)
 
     def evaluate(m):

@@ -451,6 +451,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     eps_all = rng.standard_normal((spec.max_iter, n_s, k_p, 3)) * spec.mask  # fixed: no noise
     done = ds["converged"].values.max(0).astype(bool) if first else np.zeros(n_s, bool)
     states = None
+    # each start's flows at its lowest chi2 so far (the curvature batch's donor): a flow that
+    # left the best iterate's regime afterwards is not carried back to it
+    best_states, best_loss = None, np.full(n_s, np.inf)
     if spec.scan and not first:  # the starts are the scan's best points
         ds, chosen, states = _scan(ds, ev, spec, initial, log)
         u = jnp.asarray(chosen)
@@ -513,6 +516,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             ds["u"].values[it] = un
             ds["theta"].values[it] = to_physical(un, lo_hi)
             ds["loss"].values[it], ds["loss_std"].values[it] = loss, loss_std
+            if spec.warm_start:
+                best_states = _keep_best(ev.engine, best_states, new_states, loss, best_loss,
+                                         2 * k_p)
             ds["grad"].values[it], ds["grad_std"].values[it] = g, g_std
             ds["failed_members"].values[it] = failed
             # stopping: no improvement of the best loss within patience that beats rel_tol
@@ -564,7 +570,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if done.all():
                 break
         chunk0 = ev.chunk_wall
-        ds = finish(ds, ev, spec, states, log, initial)
+        ds = finish(ds, ev, spec, best_states, log, initial)
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
             ds.attrs["curvature_redo_chunk_wall_time_s"] = ev.chunk_wall - chunk0
@@ -732,6 +738,20 @@ def excluded_starts(loss, loss_std, margin: float, run: int = 2) -> np.ndarray:
         with np.errstate(invalid="ignore"):
             out &= row - 2.0 * row_std > row[lead] + 2.0 * row_std[lead] + margin
     return out
+
+
+def _keep_best(engine, best, new, loss, best_loss, per: int):
+    """Batched States ``best`` ([S * per] members) with the members of every start whose chi2
+    ``loss`` [S] (NaN: not simulated) is below its ``best_loss`` [S] (updated in place) taken
+    from ``new``: each start's flows at its lowest chi2 so far."""
+    loss = np.asarray(loss, float)
+    with np.errstate(invalid="ignore"):
+        better = np.isfinite(loss) & (loss < best_loss)
+    if not better.any():
+        return best
+    best_loss[better] = loss[better]
+    rows = np.flatnonzero(np.repeat(better, per))
+    return _put(engine, best, rows, _take(new, rows, loss.size * per), loss.size * per)
 
 
 def _take(states, rows, size: int):

@@ -1266,3 +1266,39 @@ def test_a_curvature_batch_short_of_samples_fits_no_bowl_and_claims_nothing():
     near = far.copy(deep=True)
     near["sample_u"].values[:] = 0.1  # two samples of the iterations inside the radius
     assert fit_bowl(near, spec, u0, d[:9], loss[:9]).shortfall == 0
+
+
+class _DriftingEvaluator(_BowlEvaluator):
+    """The bowl, but a flow run in calls 3 and 4 (iterations 3 and 4) leaves the best regime
+    for good: chi2 + 100 from then on, in every flow that continues it."""
+
+    def __call__(self, u, states=None, transient=1.0, progress=None):
+        loss, prof, new, err = super().__call__(u, states, transient, progress)
+        before = np.zeros(len(loss), bool) if states is None else np.asarray(
+            states.get("drift", np.zeros(len(loss), bool)))
+        new["drift"] = before | (len(_BowlEvaluator.calls) in (3, 4))
+        _DriftingEvaluator.last = loss + 100.0 * new["drift"]
+        return _DriftingEvaluator.last, prof, new, err
+
+
+def test_the_curvature_batch_continues_the_flow_of_the_best_iteration_not_the_last(
+        monkeypatch, tmp_path):
+    """A start's flows drift out of the best regime after its second iteration (chi2 + 100):
+    the curvature batch continues the best iteration's best-fitting member, not the last
+    iteration's, whose flow would carry the drift back to u*."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _DriftingEvaluator)
+    _BowlEvaluator.calls, _BowlEvaluator.fail_spin = [], False
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((3.0, 1.0, 0.3),), max_iter=4, patience=4,
+                               pairs=2, direction_slices=False, warm_start=True)
+    ds = fit(load_default("front"), base, spec, out=tmp_path / "fit.nc")
+    loss = ds["loss"].values[:, 0]
+    assert (loss[2:] > loss[:2].max() + 50).all()  # the drift
+    assert int(ds.attrs["best_iteration"]) == int(np.argmin(loss)) == 1
+    _, ran = _BowlEvaluator.calls[spec.max_iter]  # the curvature batch's start
+    np.testing.assert_array_equal(ran, 2)  # the flow of iteration 2, not of iteration 4
+    assert _DriftingEvaluator.last[0] < loss[2:].min() - 50  # the centre: u*'s own regime
