@@ -31,6 +31,7 @@ from inversion.coordinates import jacobian_diag, to_physical, to_unconstrained
 from inversion.estimators import antithetic_gradient, quadratic_hessian
 from inversion.finish import (
     POOR_CHI2,
+    best_iterate,
     claimed_modes,
     curvature_donor,
     finish,
@@ -453,7 +454,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     states = None
     # each start's flows at its lowest chi2 so far (the curvature batch's donor): a flow that
     # left the best iterate's regime afterwards is not carried back to it
-    best_states, best_loss = None, np.full(n_s, np.inf)
+    best_states, best_loss, best_iter = None, np.full(n_s, np.inf), np.full(n_s, -1)
     if spec.scan and not first:  # the starts are the scan's best points
         ds, chosen, states = _scan(ds, ev, spec, initial, log)
         u = jnp.asarray(chosen)
@@ -517,8 +518,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             ds["theta"].values[it] = to_physical(un, lo_hi)
             ds["loss"].values[it], ds["loss_std"].values[it] = loss, loss_std
             if spec.warm_start:
-                best_states = _keep_best(ev.engine, best_states, new_states, loss, best_loss,
-                                         2 * k_p)
+                with np.errstate(invalid="ignore"):
+                    better = np.isfinite(loss) & (loss < best_loss)
+                best_loss[better], best_iter[better] = loss[better], it
+                best_states = _keep_best(ev.engine, best_states, new_states, better, 2 * k_p)
             ds["grad"].values[it], ds["grad_std"].values[it] = g, g_std
             ds["failed_members"].values[it] = failed
             # stopping: no improvement of the best loss within patience that beats rel_tol
@@ -570,6 +573,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if done.all():
                 break
         chunk0 = ev.chunk_wall
+        if best_states is not None:
+            s_b, it_b, _ = best_iterate(ds, spec.patience)
+            if best_iter[s_b] != it_b:  # u*'s flows ran before a resume: not kept
+                best_states = None
         ds = finish(ds, ev, spec, best_states, log, initial)
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
@@ -740,18 +747,15 @@ def excluded_starts(loss, loss_std, margin: float, run: int = 2) -> np.ndarray:
     return out
 
 
-def _keep_best(engine, best, new, loss, best_loss, per: int):
-    """Batched States ``best`` ([S * per] members) with the members of every start whose chi2
-    ``loss`` [S] (NaN: not simulated) is below its ``best_loss`` [S] (updated in place) taken
-    from ``new``: each start's flows at its lowest chi2 so far."""
-    loss = np.asarray(loss, float)
-    with np.errstate(invalid="ignore"):
-        better = np.isfinite(loss) & (loss < best_loss)
+def _keep_best(engine, best, new, better, per: int):
+    """Batched States ``best`` ([S * per] members, or None) with the members of the starts
+    ``better`` [S] (those whose chi2 just fell below their best) taken from ``new``: each
+    start's flows at its lowest chi2 so far."""
+    better = np.asarray(better, bool)
     if not better.any():
         return best
-    best_loss[better] = loss[better]
     rows = np.flatnonzero(np.repeat(better, per))
-    return _put(engine, best, rows, _take(new, rows, loss.size * per), loss.size * per)
+    return _put(engine, best, rows, _take(new, rows, better.size * per), better.size * per)
 
 
 def _take(states, rows, size: int):

@@ -1302,3 +1302,43 @@ def test_the_curvature_batch_continues_the_flow_of_the_best_iteration_not_the_la
     _, ran = _BowlEvaluator.calls[spec.max_iter]  # the curvature batch's start
     np.testing.assert_array_equal(ran, 2)  # the flow of iteration 2, not of iteration 4
     assert _DriftingEvaluator.last[0] < loss[2:].min() - 50  # the centre: u*'s own regime
+
+
+class _ResumedEvaluator(_BowlEvaluator):
+    """The bowl; a process interrupted at call ``stop`` (KeyboardInterrupt), and chi2 + 100
+    in every call of a resumed process (``resumed``)."""
+
+    stop, resumed = None, False
+
+    def __call__(self, u, states=None, transient=1.0, progress=None):
+        if len(_BowlEvaluator.calls) + 1 == _ResumedEvaluator.stop:
+            raise KeyboardInterrupt("stand-in interrupt")
+        loss, prof, new, err = super().__call__(u, states, transient, progress)
+        return loss + 100.0 * _ResumedEvaluator.resumed, prof, new, err
+
+
+def test_after_a_resume_the_curvature_batch_starts_anew_when_u_stars_flows_were_not_kept(
+        monkeypatch, tmp_path):
+    """The flows are not stored in the file. When u* is an iterate from before the resume, its
+    flows are gone, so the curvature batch starts from the spec's start (with the full
+    spin-up) instead of from a later iteration's flows."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _ResumedEvaluator)
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((3.0, 1.0, 0.3),), max_iter=4, patience=4,
+                               pairs=2, direction_slices=False, warm_start=True)
+    out = tmp_path / "fit.nc"
+    _BowlEvaluator.calls, _BowlEvaluator.fail_spin = [], False
+    _ResumedEvaluator.stop, _ResumedEvaluator.resumed = 3, False
+    with pytest.raises(KeyboardInterrupt):
+        fit(load_default("front"), base, spec, out=out)
+    _BowlEvaluator.calls, _BowlEvaluator.transients = [], []
+    _ResumedEvaluator.stop, _ResumedEvaluator.resumed = None, True
+    ds = fit(load_default("front"), base, spec, out=out)
+    assert int(ds.attrs["best_iteration"]) == 1  # before the resume: iterations 3-4 are worse
+    assert len(_BowlEvaluator.calls) == 3  # iterations 3 and 4, then the curvature batch
+    cur, ran = _BowlEvaluator.calls[-1]
+    assert ran is None and _BowlEvaluator.transients[-1][0] == spec.spinup
