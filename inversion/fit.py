@@ -477,9 +477,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             rows = np.flatnonzero(simulated)
             chunk0 = ev.chunk_wall
             prev = start_states if states is None else states
-            from_, transient = _take(prev, rows, members.shape[0]), spec.relax
             if states is None:
                 from_, transient = shared_spinup(ev, un, run, 2 * k_p, start_states, log, it)
+            else:
+                from_, transient = _take(states, rows, members.shape[0]), spec.relax
             run_losses, _, run_states, run_err = ev(members[rows], from_, transient)
             losses = np.full(members.shape[0], np.nan)
             losses[rows] = run_losses
@@ -678,10 +679,12 @@ def shared_spinup(ev: Evaluator, u, run, per: int, states, log, it: int):
     the protocol), with ``spinup <= relax``, or when a start's flow fails, every member spins
     up on its own: (its ``states``, ``spinup``)."""
     spec = ev.spec
-    rows = np.flatnonzero(np.repeat(run, per))
-    own = _take(states, rows, run.size * per), spec.spinup
+
+    def own():
+        return _take(states, np.flatnonzero(np.repeat(run, per)), run.size * per), spec.spinup
+
     if not spec.warm_start or spec.spinup <= spec.relax:
-        return own
+        return own()
     first = np.flatnonzero(run) * per
     centres, err = ev.spin(np.asarray(u)[run], _take(states, first, run.size * per),
                            spec.spinup - spec.relax)
@@ -689,7 +692,7 @@ def shared_spinup(ev: Evaluator, u, run, per: int, states, log, it: int):
         log(f"iteration {it + 1}: the spin-up of start(s) "
             f"{', '.join(str(s) for s in np.flatnonzero(run)[np.asarray(err) != 0])} failed; "
             f"every member spins up {spec.spinup:g} s on its own")
-        return own
+        return own()
     return jax.tree_util.tree_map(lambda x: x[np.repeat(np.arange(first.size), per)],
                                   centres), spec.relax
 
