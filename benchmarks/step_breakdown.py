@@ -30,7 +30,6 @@ def median_us(f, args, repeats, per=1):
 
 
 def main():
-    from snowjax.neighbors import displacement_criterion
     from snowjax.params import Config
     from snowjax.rollout import Runner
     from snowjax.rules import make_rule
@@ -74,7 +73,7 @@ def main():
         return s._replace(velocity=v, history=res.history)
 
     def crit_body(s):
-        c = displacement_criterion(s.displacement, s.band, system.mobile, sim.builder.n_bands)
+        c = sim.builder.criterion(s.displacement, s.band)
         return s._replace(displacement=s.displacement * (1.0 + 1e-9 * c))
 
     build = jax.jit(lambda s: sim.builder.rebuild(s.position, s.neighbors))

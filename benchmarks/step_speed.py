@@ -36,8 +36,9 @@ import numpy as np
 
 
 def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: int,
-                    skin: float | None = None, kernel: str = "auto"):
-    """(Runner after ``warmup`` s of flow, its column, compile time [s]) of one scenario."""
+                    skin: float | None = None, kernel: str = "auto", **config):
+    """(Runner after ``warmup`` s of flow, its column, compile time [s]) of one scenario
+    (``config``: other :class:`snowjax.params.Config` fields)."""
     from snowjax.params import Config
     from snowjax.rollout import Runner
     from snowjax.rules import make_rule
@@ -47,7 +48,7 @@ def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: 
     from snowjax.step import simulator
 
     sc = get_scenario(scenario)
-    cfg = Config(dtype=dtype, step_kernel=kernel)
+    cfg = Config(dtype=dtype, step_kernel=kernel, **config)
     cfg = cfg if skin is None else cfg.replace(skin=skin)
     start = sc.start._replace(bonded=True) if scenario == 7 else sc.start
     spec = RunSpec(eta_a=sc.eta_a, eta_f=sc.eta_f, ground_friction=sc.ground_friction,
@@ -71,10 +72,11 @@ def prepared_runner(scenario: int, dtype: str, steps: int, warmup: float, seed: 
 
 
 def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, seed: int,
-          skin: float | None = None, kernel: str = "auto"):
+          skin: float | None = None, kernel: str = "auto", **config):
     from snowjax.step import step_kernel
 
-    runner, col, compile_s = prepared_runner(scenario, dtype, steps, warmup, seed, skin, kernel)
+    runner, col, compile_s = prepared_runner(scenario, dtype, steps, warmup, seed, skin, kernel,
+                                             **config)
     times, rebuilds = [], []
     for _ in range(repeats):
         r0 = int(runner.state.rebuilds)
@@ -100,6 +102,7 @@ def bench(scenario: int, dtype: str, repeats: int, steps: int, warmup: float, se
         "contacts": obs.contacts,
         "compile_s": round(compile_s, 2),
         "kernel": step_kernel(runner.engine.sim.config, runner.engine.sim.rule),
+        "ground_skin": runner.engine.sim.builder.ground_skin,
     }
 
 
@@ -135,6 +138,8 @@ def main(argv=None):
     ap.add_argument("--scenarios", default="1,7")
     ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
     ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: 0.024)")
+    ap.add_argument("--ground-skin", default=None, metavar="M",
+                    help="Config.ground_skin [m], or 'none' (the default: the skin)")
     ap.add_argument("--lammps-steps", type=int, default=20000)
     ap.add_argument("--kernel", default="auto", choices=["auto", "native", "xla"],
                     help="Config.step_kernel (default auto: native where it builds)")
@@ -148,12 +153,15 @@ def main(argv=None):
         os.sched_setaffinity(0, {a.pin})
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    config = {}
+    if a.ground_skin is not None:
+        config["ground_skin"] = None if a.ground_skin.lower() == "none" else float(a.ground_skin)
     results = []
     for s in (int(x) for x in a.scenarios.split(",")):
-        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed, a.skin, a.kernel)
+        r = bench(s, a.dtype, a.repeats, a.steps, a.warmup, a.seed, a.skin, a.kernel, **config)
         print(f"scenario {s}: {r['us_per_step']} us/step (median of {a.repeats} x {a.steps} "
               f"steps), {r['rebuilds_per_1000_steps']} rebuilds/1000 steps, "
-              f"{r['bonds']:.0f} bonds", file=sys.stderr)
+              f"{r['bonds']:.0f} bonds, K = {r['row_capacity']}", file=sys.stderr)
         results.append(r)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     peer = {"lammps_1rank_us_per_step": None, "lammps_2rank_us_per_step": None}

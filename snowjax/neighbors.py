@@ -2,7 +2,8 @@
 
 :func:`displacement_criterion` [m] is relative: each disk's displacement since the last build
 is split into its height band's mean x-displacement and a residual, so a column that
-translates as a whole (up to ~30 m/s in an avalanche) does not rebuild. No contact is missed
+translates as a whole (up to ~30 m/s in an avalanche) does not rebuild; a flowing disk near the
+fixed ground counts its whole displacement, against the ground skin. No contact is missed
 while the criterion is below the skin; the step rebuilds at ``(1 - rebuild_safety) * skin``
 and flags a full skin (``ErrorCode.STALE_NEIGHBORS``). :func:`remap_history` carries history
 between any two pair lists by pair identity (e.g. a stored file's pair slots onto a new
@@ -58,29 +59,46 @@ def remap_history(old_pairs, old_history: ContactHistory, new_pairs, n_total: in
     return new_history, err.astype(jnp.int32)
 
 
-def displacement_criterion(displacement, band, mobile, n_bands: int):
-    """The relative-displacement criterion [m] (docs/MODEL.md §8).
+def displacement_criterion(displacement, band, mobile, n_bands: int, zone_bands: int = 1,
+                           ground_ratio: float = 1.0):
+    """The relative-displacement criterion [m of ``Config.skin``] (docs/MODEL.md §8).
 
     Args:
       displacement: [N, 2] m since the last build; band: [N] int32 height band at the build;
-      mobile: [N] bool; n_bands: number of bands (static).
+      mobile: [N] bool; n_bands: number of bands (static); zone_bands: a flowing disk within
+        this many bands of a fixed one may reach it (static, ``TableBuilder.zone_bands``);
+      ground_ratio: skin / ground skin (``TableBuilder.ground_ratio``).
 
-    A fixed disk does not move, so its residual is minus its band's mean: a column sliding as a
-    block over the ground row rebuilds once it has slid a skin's worth (it would not if only the
-    flowing disks counted, and contacts with the ground would be missed).
+    The larger of the flowing pairs' bound (twice the largest residual from the band's mean
+    x-displacement, plus the largest jump of that mean between adjacent bands of flowing disks)
+    and, scaled by ``ground_ratio``, the largest displacement of a flowing disk near a fixed
+    one: the ground does not move, so a column sliding over it as a block reaches the trigger
+    once it has slid the ground skin's share.
+
+    Example::
+
+        displacement_criterion(jnp.array([[0.01, 0.0], [0.0, 0.0]]), jnp.array([1, 0]),
+                               jnp.array([True, False]), 2, 1, 1 / 3)  # 0.01 / 3 m
     """
+    dt = displacement.dtype
     dx = jnp.where(mobile, displacement[:, 0], 0.0)
-    w = mobile.astype(displacement.dtype)
+    dy = jnp.where(mobile, displacement[:, 1], 0.0)
+    w = mobile.astype(dt)
     total = jax.ops.segment_sum(dx, band, n_bands)
     count = jax.ops.segment_sum(w, band, n_bands)
-    mean = total / jnp.maximum(count, 1.0)  # a band of fixed disks only: 0
-    resid_x = jnp.where(mobile, displacement[:, 0], 0.0) - mean[band]
-    resid = jnp.sqrt(resid_x**2 + jnp.where(mobile, displacement[:, 1], 0.0) ** 2)
+    mean = total / jnp.maximum(count, 1.0)
+    resid = jnp.sqrt((dx - mean[band]) ** 2 + dy**2)
     r_mobile = jnp.max(jnp.where(mobile, resid, 0.0))
-    r_fixed = jnp.max(jnp.where(mobile, 0.0, resid))
-    occupied = jax.ops.segment_sum(jnp.ones_like(w), band, n_bands) > 0
+    flowing = count > 0
     adj = jnp.abs(mean[1:] - mean[:-1])
-    adj = jnp.max(jnp.where(occupied[1:] & occupied[:-1], adj, 0.0), initial=0.0)
-    # two disks move relative to each other by at most |r_i| + |r_j| + |D_b - D_b'|: two
-    # flowing ones, or one flowing and one fixed (two fixed disks never close in)
-    return jnp.maximum(2.0 * r_mobile, r_mobile + r_fixed) + adj
+    adj = jnp.max(jnp.where(flowing[1:] & flowing[:-1], adj, 0.0), initial=0.0)
+    # two flowing disks move relative to each other by at most |r_i| + |r_j| + |D_b - D_b'|
+    flow = 2.0 * r_mobile + adj
+    # a flowing disk closes in on a fixed one by its whole displacement
+    near = jax.ops.segment_sum(1.0 - w, band, n_bands) > 0
+    for _ in range(zone_bands):
+        no = jnp.zeros((1,), bool)
+        near = near | jnp.concatenate([near[1:], no]) | jnp.concatenate([no, near[:-1]])
+    sq = jnp.where(mobile & near[band], dx * dx + dy * dy, 0.0)
+    ground = jnp.sqrt(jnp.max(sq, initial=0.0)) * jnp.asarray(ground_ratio, dt)
+    return jnp.maximum(flow, ground)

@@ -124,6 +124,9 @@ class Config:
         "fixed" (``dt``) or "pfc-auto" (``dt`` set to :func:`snowjax.stability.pfc_time_step`).
       skin: neighbour skin [m] (cutoff 2 r_max + skin); rebuild_safety: rebuild at
         (1 - rebuild_safety) skin, a full skin is an error.
+      ground_skin: the skin [m] of a flowing disk's pairs with the ground disks (None:
+        ``skin``); the ground never moves, so a plug sliding over it rebuilds once per
+        (1 - rebuild_safety) ground_skin of slide (docs/MODEL.md §8).
       capacity_multiplier, row_headroom: head room of the table's cells (factor) and rows (slots).
       dp_mode: PFC dashpot mode 0-3 (default 2: no shear dashpot while sliding; MODEL.md §3).
       ground_damping_mass: "harmonic" (m_c = m_i m_g / (m_i + m_g)) or "ball" (m_c = m_i).
@@ -149,6 +152,7 @@ class Config:
     density: float = 500.0
     dt: float = 1.0e-4
     skin: float = 0.024
+    ground_skin: float | None = None
     capacity_multiplier: float = 1.5
     row_headroom: int = 1
     dp_mode: int = 2
@@ -172,6 +176,8 @@ class Config:
         for name in ("length", "height", "r_min", "r_max", "ground_radius", "density", "dt",
                      "skin", "capacity_multiplier"):
             positive(name)
+        if self.ground_skin is not None:
+            positive("ground_skin")
         if self.r_max < self.r_min:
             raise ParameterError(
                 f"Config.r_max ({self.r_max}) must be >= Config.r_min ({self.r_min})"

@@ -141,7 +141,8 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             rebuilds=jnp.zeros((), jnp.int32),
         )
 
-    context = _Context(system, config, rule, n_rows, space, builder.n_bands)
+    context = _Context(system, config, rule, n_rows, space, builder.n_bands, builder.zone_bands,
+                       builder.ground_ratio)
 
     def step_fn(state: State, schedule, token=None) -> State:
         params = schedule.at(state.time)
@@ -179,6 +180,8 @@ class _Context(NamedTuple):
     n_rows: int
     space: object
     n_bands: int
+    zone_bands: int
+    ground_ratio: float
 
 
 def step_kernel(config: Config, rule) -> str:
@@ -244,7 +247,7 @@ def _advance(state: State, params, ctx: _Context, token):
     # the criterion and the list only decide which pairs are looked at: not differentiated
     # (the sqrt in the criterion has an infinite derivative at zero displacement)
     crit = displacement_criterion(jax.lax.stop_gradient(displacement), state.band, mobile,
-                                  ctx.n_bands)
+                                  ctx.n_bands, ctx.zone_bands, ctx.ground_ratio)
     return (position, velocity, omega, displacement, res.history, err.astype(jnp.int32), crit)
 
 
@@ -300,7 +303,8 @@ def _native_differentiable(state: State, params, ctx: _Context):
                interval=np.int64(config.formation_interval),
                rule=np.int64(isinstance(ctx.rule, SmoothRule)),
                nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP),
-               n_bands=np.int64(ctx.n_bands), threads=np.int64(native.threads()))
+               n_bands=np.int64(ctx.n_bands), zone_bands=np.int64(ctx.zone_bands),
+               ground_ratio=np.float64(ctx.ground_ratio), threads=np.int64(native.threads()))
     return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype), out[10])
 
 

@@ -2,9 +2,11 @@
 
 Row i (one per disk up to the last flowing one) lists in K slots the disks j it owns among
 those with d_ij < r_i + r_j + skin at the last build (index N = empty): its neighbours on the
-right (minimum image; ties: above). Ground-ground pairs are never listed. A pair bonded in the
-table being rebuilt stays listed whatever its distance: a strong, compliant bond can stretch
-beyond the skin before it breaks (docs/MODEL.md §8). A pair's history
+right (minimum image; ties: above). A ground disk (fixed, numbered after the last flowing one:
+no row) is owned by the flowing disk it pairs with, and listed within ``r_i + r_j +
+ground_skin``, from cells of its own along x. Ground-ground pairs are never listed. A pair
+bonded in the table being rebuilt stays listed whatever its distance: a strong, compliant bond
+can stretch beyond the skin before it breaks (docs/MODEL.md §8). A pair's history
 lives in its one slot; the reverse index lists, for each row, the slots owned by its other
 neighbours, so the step gathers the non-owner's share instead of a scatter-add. A rebuild
 carries the history over by pair identity; :mod:`snowjax.neighbors` decides when. The build
@@ -97,10 +99,26 @@ class TableBuilder:
     y_offset: float
     band_height: float
     n_bands: int
+    ground_skin: float
+    n_gx: int
+    ground_cell_x: float
+    zone_bands: int
 
     @property
     def n_total(self) -> int:
         return int(self.radius.shape[0])
+
+    @property
+    def ground_ratio(self) -> float:
+        """skin / ground skin: the factor of the ground term in the rebuild criterion."""
+        return self.config.skin / self.ground_skin
+
+    def criterion(self, displacement, band):
+        """:func:`snowjax.neighbors.displacement_criterion` of this system [m] (jit-able)."""
+        from .neighbors import displacement_criterion
+
+        return displacement_criterion(displacement, band, jnp.asarray(self.mobile),
+                                      self.n_bands, self.zone_bands, self.ground_ratio)
 
     def bands(self, position):
         b = jnp.floor((position[:, 1] + self.y_offset) / self.band_height).astype(jnp.int32)
@@ -169,19 +187,32 @@ def table_builder(config: Config, radius, mass, mobile) -> TableBuilder:
     y_box = y_offset + 2.0 * config.height + 1.0
     n_cy = max(1, int(math.ceil(y_box / reach)))
     n_bands = int(y_box / reach) + 2
+    # the ground skin holds for the disks without rows (the ground, numbered after the last
+    # flowing disk); a fixed disk with a row pairs through the flow's cells, with the skin
+    ground_skin = config.skin if config.ground_skin is None else float(config.ground_skin)
+    if not mobile[:n_rows].all():
+        ground_skin = config.skin
+    r_flow = float(radius[mobile].max()) if mobile.any() else 0.0
+    r_fixed = float(radius[~mobile].max()) if (~mobile).any() else 0.0
+    n_gx = max(1, int(config.length / (r_flow + r_fixed + ground_skin)))
+    # a flowing disk more bands than this away from every fixed one cannot reach one before
+    # the criterion rebuilds: it moved less than skin / 2 vertically (docs/MODEL.md §8)
+    zone_bands = max(1, math.ceil((r_flow + r_fixed + 0.5 * config.skin) / reach))
     return TableBuilder(config, radius, mass, mobile, n_rows, n_cx, n_cy, config.length / n_cx,
-                        reach, y_offset, reach, n_bands)
+                        reach, y_offset, reach, n_bands, ground_skin, n_gx,
+                        config.length / n_gx, zone_bands)
 
 
 def _candidates(b: TableBuilder, position, cap: int):
     """[M, R] candidate neighbours of each rowed disk (N = none; slot-major, as the table),
-    cell overflow and the fullest cell."""
-    n = b.n_total
+    cell overflow and the fullest cell: the rowed disks from the flow's cells, then the
+    ground disks (no rows) from the ground's cells along x, ``ground_cell_x`` wide."""
+    n, r = b.n_total, b.n_rows
     cx = jnp.floor(position[:, 0] / b.cell_x).astype(jnp.int32) % b.n_cx
     cy = jnp.clip(jnp.floor((position[:, 1] + b.y_offset) / b.cell_y).astype(jnp.int32),
                   0, b.n_cy - 1)
-    cid = cy * b.n_cx + cx
     n_cells = b.n_cx * b.n_cy
+    cid = jnp.where(jnp.arange(n) < r, cy * b.n_cx + cx, n_cells)  # the ground: in no cell
     order = jnp.argsort(cid)
     start = jnp.searchsorted(cid[order], jnp.arange(n_cells + 1, dtype=cid.dtype))
     count = start[1:] - start[:-1]
@@ -196,7 +227,21 @@ def _candidates(b: TableBuilder, position, cap: int):
             first, size = start[c], jnp.where(inside, count[c], 0)
             for s in range(cap):
                 cand.append(jnp.where(s < size, order[jnp.minimum(first + s, n - 1)], n))
-    return jnp.stack(cand), jnp.max(count) > cap, jnp.max(count)
+    fullest = jnp.max(count)
+    g = n - r
+    if g:
+        gx = jnp.floor(position[r:, 0] / b.ground_cell_x).astype(jnp.int32) % b.n_gx
+        g_order = jnp.argsort(gx)
+        g_start = jnp.searchsorted(gx[g_order], jnp.arange(b.n_gx + 1, dtype=gx.dtype))
+        g_count = g_start[1:] - g_start[:-1]
+        row_gx = jnp.floor(position[:r, 0] / b.ground_cell_x).astype(jnp.int32) % b.n_gx
+        for dx in sorted({d % b.n_gx for d in (-1, 0, 1)}):
+            c = (row_gx + dx) % b.n_gx
+            first, size = g_start[c], g_count[c]
+            for s in range(cap):
+                cand.append(jnp.where(s < size, r + g_order[jnp.minimum(first + s, g - 1)], n))
+        fullest = jnp.maximum(fullest, jnp.max(g_count))
+    return jnp.stack(cand), fullest > cap, fullest
 
 
 def _classify(b: TableBuilder, position, cand, forced=None):
@@ -212,7 +257,9 @@ def _classify(b: TableBuilder, position, cand, forced=None):
     dx = x[cj] - x[None, :r]
     dx = dx - cfg.length * jnp.round(dx / cfg.length)
     dy = y[cj] - y[None, :r]
-    reach = radius[None, :r] + radius[cj] + cfg.skin
+    skin = jnp.where(cand >= r, jnp.asarray(b.ground_skin, position.dtype),
+                     jnp.asarray(cfg.skin, position.dtype))  # a ground pair: the ground skin
+    reach = radius[None, :r] + radius[cj] + skin
     row = jnp.arange(r)[None, :]
     near = dx * dx + dy * dy < reach * reach
     if forced is not None:
@@ -345,7 +392,9 @@ def native_rebuild(b: TableBuilder, position, table: ContactTable, history: Cont
         n_cx=np.int64(b.n_cx), n_cy=np.int64(b.n_cy), cap=np.int64(table.cell_capacity),
         cell_x=np.float64(b.cell_x), cell_y=np.float64(b.cell_y),
         y_offset=np.float64(b.y_offset), length=np.float64(cfg.length),
-        skin=np.float64(cfg.skin), bond_lost_bit=np.int64(ErrorCode.BOND_LOST))
+        skin=np.float64(cfg.skin), ground_skin=np.float64(b.ground_skin),
+        n_gx=np.int64(b.n_gx), ground_cell_x=np.float64(b.ground_cell_x),
+        bond_lost_bit=np.int64(ErrorCode.BOND_LOST))
     new = ContactTable(nbr, nb_radius, nb_mass, nb_mobile, rev_slot, rev_row, over, n,
                        table.cell_capacity)
     found, flat = src >= 0, jnp.maximum(src, 0)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from snowjax import native
-from snowjax.neighbors import displacement_criterion
 from snowjax.params import Config, ParameterError, Params
 from snowjax.rules import ExactRule, SmoothRule
 from snowjax.state import ErrorCode
@@ -158,8 +157,7 @@ def test_the_state_carries_the_criterion_of_its_displacement():
         sim = simulator(system, cfg.replace(step_kernel=kernel), ExactRule())
         st = jax.jit(lambda s, sim=sim: jax.lax.fori_loop(
             0, 300, lambda i, s: sim.step_fn(s, params), s))(sim.init_fn(pos, vel))
-        want = displacement_criterion(st.displacement, st.band, system.mobile,
-                                      sim.builder.n_bands)
+        want = sim.builder.criterion(st.displacement, st.band)
         assert float(want) > 0.0
         np.testing.assert_allclose(st.criterion, want, rtol=1e-12, err_msg=kernel)
         assert bool(needs_rebuild(st, sim)) == bool(

@@ -1,6 +1,9 @@
 // The contact table's rebuild as one XLA FFI custom call (CPU): a cell list, the owned and
 // reverse slots of every row, and where each new slot's history sits in the old table.
 //
+// A flowing disk's pairs with the ground disks (those without rows) are listed within the
+// ground skin, from cells of their own along x.
+//
 // A pair bonded in the old table stays listed whatever its distance (its second entry, taken
 // only beyond the cutoff, where the cell search does not list it).
 //
@@ -11,6 +14,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -20,8 +24,8 @@ namespace ffi = xla::ffi;
 namespace {
 
 struct Grid {
-  int64_t n_cx, n_cy, cap;
-  double cell_x, cell_y, y_offset, length, skin;
+  int64_t n_cx, n_cy, cap, n_gx;
+  double cell_x, cell_y, y_offset, length, skin, ground_skin, ground_cell_x;
 };
 
 // float -> int32 as XLA converts it (NaN -> 0, saturating), after a floor
@@ -65,11 +69,13 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   const int32_t n32 = int32_t(n), r32 = int32_t(R);
   const int32_t n_cx = int32_t(g.n_cx), n_cy = int32_t(g.n_cy), cap = int32_t(g.cap);
   const T cell_x = T(g.cell_x), cell_y = T(g.cell_y), y_off = T(g.y_offset), L = T(g.length);
-  const T skin = T(g.skin);
-  // --- the cell list: disks by cell, ascending index within a cell (a stable sort)
+  const T skin = T(g.skin), ground_skin = T(g.ground_skin), gcell_x = T(g.ground_cell_x);
+  const int32_t n_gx = int32_t(g.n_gx);
+  // --- the cell list of the rowed disks: by cell, ascending index within a cell (a stable
+  // sort); the ground disks (no rows) have a list of their own, in cells along x
   const int64_t n_cells = int64_t(n_cx) * n_cy;
   std::vector<int32_t> cx(n), cy(n), start(n_cells + 1, 0), order(n);
-  for (int64_t d = 0; d < n; ++d) {
+  for (int64_t d = 0; d < R; ++d) {
     cx[d] = floor_mod(floor_index(pos[2 * d] / cell_x), n_cx);
     const int32_t y = floor_index((pos[2 * d + 1] + y_off) / cell_y);
     cy[d] = y < 0 ? 0 : (y > n_cy - 1 ? n_cy - 1 : y);
@@ -82,15 +88,36 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   }
   {
     std::vector<int32_t> next(start.begin(), start.end() - 1);
-    for (int64_t d = 0; d < n; ++d) order[next[int64_t(cy[d]) * n_cx + cx[d]]++] = int32_t(d);
+    for (int64_t d = 0; d < R; ++d) order[next[int64_t(cy[d]) * n_cx + cx[d]]++] = int32_t(d);
+  }
+  const int64_t G = n - R;
+  std::vector<int32_t> gx(G), g_start(n_gx + 1, 0), g_order(G);
+  for (int64_t q = 0; q < G; ++q) {
+    gx[q] = floor_mod(floor_index(pos[2 * (R + q)] / gcell_x), n_gx);
+    ++g_start[gx[q] + 1];
+  }
+  for (int32_t c = 0; c < n_gx; ++c) {
+    fullest = std::max(fullest, g_start[c + 1]);
+    g_start[c + 1] += g_start[c];
+  }
+  {
+    std::vector<int32_t> next(g_start.begin(), g_start.end() - 1);
+    for (int64_t q = 0; q < G; ++q) g_order[next[gx[q]]++] = int32_t(R + q);
+  }
+  // a row this far above every ground disk cannot pair with one: its test is skipped
+  T g_top = -std::numeric_limits<T>::infinity(), g_rad = T(0);
+  for (int64_t q = 0; q < G; ++q) {
+    g_top = std::max(g_top, pos[2 * (R + q) + 1]);
+    g_rad = std::max(g_rad, rad[R + q]);
   }
   bool over = fullest > cap;
   // the disks in cell order, structure of arrays: a row's candidates are read contiguously
   // (padded by a chunk of the candidate test, whose lanes past a span's end are masked)
+  // (the ground's after the rowed disks', from position R on)
   std::vector<T> sx(n + kChunk, T(0)), sy(n + kChunk, T(0)), sr(n + kChunk, T(0));
   std::vector<int32_t> sj(n + kChunk, -1), smob(n + kChunk, 0);
   for (int64_t p = 0; p < n; ++p) {
-    const int32_t d = order[p];
+    const int32_t d = p < R ? order[p] : g_order[p - R];
     sx[p] = pos[2 * d], sy[p] = pos[2 * d + 1], sr[p] = rad[d], sj[p] = d;
     smob[p] = mobile[d] != 0;
   }
@@ -99,6 +126,10 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
   for (int32_t d : {-1, 0, 1}) offsets.push_back(floor_mod(d, n_cx));
   std::sort(offsets.begin(), offsets.end());
   offsets.erase(std::unique(offsets.begin(), offsets.end()), offsets.end());
+  std::vector<int32_t> g_offsets;  // the same for the ground's cells
+  for (int32_t d : {-1, 0, 1}) g_offsets.push_back(floor_mod(d, n_gx));
+  std::sort(g_offsets.begin(), g_offsets.end());
+  g_offsets.erase(std::unique(g_offsets.begin(), g_offsets.end()), g_offsets.end());
   // --- owned and reverse slots of every row (branch-free appends: the distance test is
   // a coin flip that a branch would mispredict)
   // the old table's bonded pairs beyond the cutoff, for each row (the cell search lists those
@@ -114,7 +145,7 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
       T ddx = pos[2 * j] - pos[2 * i];
       if (std::abs(ddx) >= quarter_L) ddx = ddx - L * std::nearbyint(ddx / L);
       const T ddy = pos[2 * j + 1] - pos[2 * i + 1];
-      const T reach = (rad[i] + rad[j]) + skin;
+      const T reach = (rad[i] + rad[j]) + (j >= r32 ? ground_skin : skin);
       if (ddx * ddx + ddy * ddy < reach * reach) continue;
       far_row.push_back(i), far_nb.push_back(j);
       if (j < r32) far_row.push_back(j), far_nb.push_back(i);
@@ -130,7 +161,8 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
     std::vector<int32_t> next(bonded_start.begin(), bonded_start.end() - 1);
     for (size_t q = 0; q < far_row.size(); ++q) bonded[next[far_row[q]]++] = far_nb[q];
   }
-  const int64_t most = int64_t(offsets.size()) * 3 * cap + most_bonded;
+  const int64_t most = int64_t(offsets.size()) * 3 * cap + int64_t(g_offsets.size()) * cap +
+                       most_bonded;
   std::vector<int32_t> owned(most + kChunk + 1), reverse(most + kChunk + 1);
   for (int32_t i = 0; i < r32; ++i) {
     // the first cap disks of each neighbouring cell, as spans of the cell order, merged
@@ -158,12 +190,10 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
     int64_t n_own = 0, n_rev = 0;
     const T xi = pos[2 * i], yi = pos[2 * i + 1], ri = rad[i];
     const bool mob_i = mobile[i] != 0;
-    for (int q = 0; q < n_spans; ++q) {
-      const int32_t p0 = spans[q].first;
-      int32_t p1 = spans[q].second;
-      while (q + 1 < n_spans && spans[q + 1].first == p1) p1 = spans[++q].second;
-      // the test in chunks of kChunk candidates, branch-free so that it vectorises, then the
-      // appends (the wrap is computed for every lane and kept where |dx| >= L / 4, as before)
+    // the test of the candidates at positions [p0, p1) of the cell order, in chunks of kChunk,
+    // branch-free so that it vectorises, then the appends (the wrap is computed for every lane
+    // and kept where |dx| >= L / 4, as before)
+    auto test = [&](int32_t p0, int32_t p1, T pair_skin) {
       for (int32_t c = p0; c < p1; c += kChunk) {
         int32_t code[kChunk];
         const T* const cx_ = sx.data() + c;
@@ -179,7 +209,7 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
           const T wrapped = ddx0 - L * std::nearbyint(ddx0 / L);
           const T ddx = std::abs(ddx0) >= quarter_L ? wrapped : ddx0;
           const T ddy = cy_[l] - yi;
-          const T reach = (ri + cr_[l]) + skin;
+          const T reach = (ri + cr_[l]) + pair_skin;
           const bool ok = (l < left) & (j != i) & (mob_i | (cm_[l] != 0)) &
                           (ddx * ddx + ddy * ddy < reach * reach);
           const bool owns = (j >= r32) | (ddx > T(0)) | ((ddx == T(0)) & (ddy > T(0)));
@@ -191,6 +221,28 @@ int32_t Rebuild(const Grid& g, int64_t n, int64_t K, int64_t Kr, int64_t Ko, int
           n_own += code[l] == 1;
           n_rev += code[l] == 2;
         }
+      }
+    };
+    for (int q = 0; q < n_spans; ++q) {
+      const int32_t p0 = spans[q].first;
+      int32_t p1 = spans[q].second;
+      while (q + 1 < n_spans && spans[q + 1].first == p1) p1 = spans[++q].second;
+      test(p0, p1, skin);
+    }
+    // the ground's cells (a fixed row never pairs with the ground); a row higher than any
+    // ground pair's reach above the top ground disk fails every test, so it skips them
+    if (mob_i && G > 0 && !(yi - g_top > T(2) * ((ri + g_rad) + ground_skin))) {
+      const int32_t gi = floor_mod(floor_index(xi / gcell_x), n_gx);
+      int32_t gs[3];
+      const int n_g = int(g_offsets.size());
+      for (int q = 0; q < n_g; ++q) {
+        const int32_t x = gi + g_offsets[q];
+        gs[q] = x >= n_gx ? x - n_gx : x;
+      }
+      for (int q = 0; q < n_g; ++q) {
+        const int32_t first = g_start[gs[q]];
+        const int32_t size = std::min(g_start[gs[q] + 1] - first, cap);
+        test(int32_t(R) + first, int32_t(R) + first + size, ground_skin);
       }
     }
     for (int32_t q = bonded_start[i]; q < bonded_start[i + 1]; ++q) {  // beyond the cutoff
@@ -265,13 +317,15 @@ ffi::Error RebuildImpl(ffi::AnyBuffer pos, ffi::AnyBuffer rad, ffi::AnyBuffer ma
                        ffi::Result<ffi::Buffer<ffi::S32>> src,
                        ffi::Result<ffi::Buffer<ffi::S32>> err, int64_t n_cx, int64_t n_cy,
                        int64_t cap, double cell_x, double cell_y, double y_offset,
-                       double length, double skin, int64_t bond_lost_bit) {
-  const Grid g{n_cx, n_cy, cap, cell_x, cell_y, y_offset, length, skin};
+                       double length, double skin, double ground_skin, int64_t n_gx,
+                       double ground_cell_x, int64_t bond_lost_bit) {
+  const Grid g{n_cx, n_cy, cap, n_gx, cell_x, cell_y, y_offset, length, skin, ground_skin,
+               ground_cell_x};
   const auto dn = nbr->dimensions(), dr = rev_row->dimensions(), dold = old_nbr.dimensions();
   if (dn.size() != 2 || dr.size() != 2 || dold.size() != 2)
     return ffi::Error::InvalidArgument("snowjax_rebuild: tables must be [K, R]");
   const int64_t n = rad.element_count(), R = dn[1];
-  if (dr[1] != R || dold[1] != R || R > n || n < 1 || n_cx < 1 || n_cy < 1)
+  if (dr[1] != R || dold[1] != R || R > n || n < 1 || n_cx < 1 || n_cy < 1 || n_gx < 1)
     return ffi::Error::InvalidArgument("snowjax_rebuild: inconsistent sizes");
   if (old_bond.element_count() != old_nbr.element_count())
     return ffi::Error::InvalidArgument("snowjax_rebuild: old bond and table differ in size");
@@ -324,4 +378,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<double>("y_offset")
         .Attr<double>("length")
         .Attr<double>("skin")
+        .Attr<double>("ground_skin")
+        .Attr<int64_t>("n_gx")
+        .Attr<double>("ground_cell_x")
         .Attr<int64_t>("bond_lost_bit"));

@@ -86,7 +86,8 @@ T sigmoid(T x) {
 struct Options {
   double dt, length, max_overlap, moment_factor;
   int64_t ball, bond_dashpot, dp_mode, after_breakage, interval, rule;
-  int64_t nan_bit, overlap_bit, n_bands;
+  int64_t nan_bit, overlap_bit, n_bands, zone_bands;
+  double ground_ratio;
 };
 
 // The table's rows are cut into kBlocks fixed blocks of consecutive rows, each with its own
@@ -106,59 +107,73 @@ std::vector<T>& scratch(int which, int64_t size) {
   return b;
 }
 
-// snowjax.neighbors.displacement_criterion of the displacement disp [n, 2] [m]: the largest
-// residual of a flowing disk (its displacement less its band's mean x displacement), twice,
-// or plus the largest of a fixed disk (minus its band's mean), plus the largest jump of that
-// mean between adjacent bands holding any disk.
+// snowjax.neighbors.displacement_criterion of the displacement disp [n, 2] [m]: the larger
+// of the flowing pairs' bound (twice the largest residual of a flowing disk, its displacement
+// less its band's mean x displacement, plus the largest jump of that mean between adjacent
+// bands of flowing disks) and ground_ratio times the largest displacement of a flowing disk
+// within zone_bands bands of a fixed one.
 template <typename T>
-T Criterion(int64_t n, int64_t n_bands, const T* disp, const T* mob, const int32_t* band) {
+T Criterion(int64_t n, int64_t n_bands, int64_t zone_bands, T ground_ratio, const T* disp,
+            const T* mob, const int32_t* band) {
   std::vector<T>& total = scratch<T>(19, n_bands);
   std::vector<T>& count = scratch<T>(20, n_bands);
-  std::vector<T>& any = scratch<T>(18, n_bands);
+  std::vector<T>& fixed = scratch<T>(18, n_bands);
+  std::vector<T>& near = scratch<T>(17, n_bands);
   std::fill(total.begin(), total.begin() + n_bands, T(0));
   std::fill(count.begin(), count.begin() + n_bands, T(0));
-  std::fill(any.begin(), any.begin() + n_bands, T(0));
+  std::fill(fixed.begin(), fixed.begin() + n_bands, T(0));
   // each band's sums in disk order, as a histogram would add them, but in registers while
   // consecutive disks share a band (they mostly do: disks are numbered bottom up), so that
   // the adds do not wait on a store to the same band's slot
   if (n > 0) {
     int32_t cur = band[0];
-    T t = T(0), c = T(0), k = T(0);
+    T t = T(0), c = T(0), f = T(0);
     for (int64_t d = 0; d < n; ++d) {
       const int32_t b = band[d];
       if (b != cur) {
-        total[cur] = t, count[cur] = c, any[cur] = k;
-        cur = b, t = total[b], c = count[b], k = any[b];
+        total[cur] = t, count[cur] = c, fixed[cur] = f;
+        cur = b, t = total[b], c = count[b], f = fixed[b];
       }
       t += mob[d] != T(0) ? disp[2 * d] : T(0);
       c += mob[d];
-      k += T(1);
+      f += T(1) - mob[d];
     }
-    total[cur] = t, count[cur] = c, any[cur] = k;
+    total[cur] = t, count[cur] = c, fixed[cur] = f;
   }
   for (int64_t b = 0; b < n_bands; ++b) total[b] = total[b] / (count[b] > T(1) ? count[b] : T(1));
+  for (int64_t b = 0; b < n_bands; ++b) {  // within zone_bands of a band with a fixed disk
+    T hit = T(0);
+    for (int64_t o = std::max<int64_t>(0, b - zone_bands);
+         o <= std::min<int64_t>(n_bands - 1, b + zone_bands); ++o)
+      hit = fixed[o] > T(0) ? T(1) : hit;
+    near[b] = hit;
+  }
   // max sqrt(r2) = sqrt(max r2) exactly: sqrt is monotonic
   // (r2 >= 0, so a max over a kind's disks equals a max over all with the others as 0; as a
   // plain max reduction the loop vectorises)
-  T r2_mobile = T(0), r2_fixed = T(0), adj = T(0);
+  T r2_mobile = T(0), d2_ground = T(0), adj = T(0);
   const T* const mean = total.data();
-#pragma omp simd reduction(max : r2_mobile, r2_fixed)
+  const T* const zone = near.data();
+#pragma omp simd reduction(max : r2_mobile, d2_ground)
   for (int64_t d = 0; d < n; ++d) {
     const bool m = mob[d] != T(0);
-    const T dx = disp[2 * d], dy = disp[2 * d + 1];  // loaded unconditionally: it vectorises
-    const T rx = (m ? dx : T(0)) - mean[band[d]], ry = m ? dy : T(0);
-    const T r2 = rx * rx + ry * ry;
-    const T r2m = m ? r2 : T(0), r2f = m ? T(0) : r2;
+    const T dx0 = disp[2 * d], dy0 = disp[2 * d + 1];  // loaded unconditionally: it vectorises
+    const T dx = m ? dx0 : T(0), dy = m ? dy0 : T(0);
+    const int32_t b = band[d];
+    const T rx = dx - mean[b];
+    const T r2 = rx * rx + dy * dy;
+    const T r2m = m ? r2 : T(0);
+    const T g2 = (m & (zone[b] != T(0))) ? dx * dx + dy * dy : T(0);
     r2_mobile = r2m > r2_mobile ? r2m : r2_mobile;
-    r2_fixed = r2f > r2_fixed ? r2f : r2_fixed;
+    d2_ground = g2 > d2_ground ? g2 : d2_ground;
   }
-  const T r_mobile = std::sqrt(r2_mobile), r_fixed = std::sqrt(r2_fixed);
   for (int64_t b = 0; b + 1 < n_bands; ++b) {
     const T a = std::abs(total[b + 1] - total[b]);
-    adj = any[b] > T(0) && any[b + 1] > T(0) && a > adj ? a : adj;
+    adj = count[b] > T(0) && count[b + 1] > T(0) && a > adj ? a : adj;
   }
-  const T pairs = T(2) * r_mobile > r_mobile + r_fixed ? T(2) * r_mobile : r_mobile + r_fixed;
-  return pairs + adj;
+  const T flow = T(2) * std::sqrt(r2_mobile) + adj;
+  const T ground = std::sqrt(d2_ground) * ground_ratio;
+  return flow > ground ? flow : ground;
 }
 
 // A persistent pool of worker threads: Run(count, threads, fn) calls fn(i) for every i < count
@@ -487,10 +502,15 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
     int32_t lo = i0, hi = i1;
     while (lo < hi && uint32_t(nb[lo]) >= uint32_t(n32)) ++lo;
     while (hi > lo && uint32_t(nb[hi - 1]) >= uint32_t(n32)) --hi;
-    for (T* out : hist_o) {
-      std::fill(out + i0, out + lo, zero);
-      std::fill(out + hi, out + i1, zero);
-    }
+    // in place (the history's buffers aliased), the padding already holds zeros: every
+    // producer of a history (allocation, rebuild, both steps) writes zeros there
+    bool in_place = true;
+    for (int q = 0; q < 5; ++q) in_place &= hist[q] == hist_o[q];
+    if (!in_place)
+      for (T* out : hist_o) {
+        std::fill(out + i0, out + lo, zero);
+        std::fill(out + hi, out + i1, zero);
+      }
     int32_t count = 0;
     for (int32_t i = lo; i < hi; ++i) count += uint32_t(nb[i]) < uint32_t(n32) ? 1 : 0;
     if (count >= kCompactBelow * (hi - lo)) {  // dense: every row of the span
@@ -540,7 +560,8 @@ T PairRows(const Options& o, const T* par, int32_t step, int64_t n, int64_t K, i
                      CSX, CSY, CST, FX, FY, TA};
     const T r = Law<T, SMOOTH, BOND_DASHPOT, true>(o, par, step, n32, 0, m, a);
     max_ratio = r > max_ratio ? r : max_ratio;
-    for (T* out : hist_o) std::fill(out + lo, out + hi, zero);
+    if (!in_place)
+      for (T* out : hist_o) std::fill(out + lo, out + hi, zero);
     for (int32_t s = 0; s < m; ++s) {  // back to the rows, in row order as the dense path
       const int32_t i = rows_of[s], j = c_nb[s];
       for (int q = 0; q < 5; ++q) hist_o[q][i] = CHO[q][s];
@@ -626,7 +647,7 @@ int32_t Step(const Options& o, int64_t n, int64_t K, int64_t R, const T* pos, co
   int32_t err = 0;
   if (bad > zero) err |= int32_t(o.nan_bit);
   if (max_ratio > T(o.max_overlap) || below > zero) err |= int32_t(o.overlap_bit);
-  criterion[0] = Criterion<T>(n, o.n_bands, disp_o, MOB, band);
+  criterion[0] = Criterion<T>(n, o.n_bands, o.zone_bands, T(o.ground_ratio), disp_o, MOB, band);
   return err;
 }
 
@@ -647,9 +668,10 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
                     double max_overlap, double moment_factor, int64_t ball, int64_t bond_dashpot,
                     int64_t dp_mode, int64_t after_breakage, int64_t interval, int64_t rule,
                     int64_t nan_bit, int64_t overlap_bit, int64_t n_bands,
-                    int64_t threads) {
+                    int64_t zone_bands, double ground_ratio, int64_t threads) {
   const Options o{dt, length, max_overlap, moment_factor, ball, bond_dashpot, dp_mode,
-                  after_breakage, interval, rule, nan_bit, overlap_bit, n_bands};
+                  after_breakage, interval, rule, nan_bit, overlap_bit, n_bands, zone_bands,
+                  ground_ratio};
   // Leading axes are members (vmap_method="broadcast_all": every input has them), each
   // member's arrays contiguous; they run on `threads` threads (Pool), one after the other when
   // threads is 1.
@@ -660,6 +682,7 @@ ffi::Error StepImpl(ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omg,
   for (size_t d = 0; d + 2 < pd.size(); ++d) members *= pd[d];
   const int64_t n = pd[pd.size() - 2], K = nd[nd.size() - 2], R = nd[nd.size() - 1];
   if (n_bands < 1) return ffi::Error::InvalidArgument("n_bands must be positive");
+  if (zone_bands < 0) return ffi::Error::InvalidArgument("zone_bands must be >= 0");
   if (threads < 1) return ffi::Error::InvalidArgument("threads must be positive");
   if (members < 1) return ffi::Error::Success();
   const int64_t slots = K * R;
@@ -766,4 +789,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<int64_t>("nan_bit")
         .Attr<int64_t>("overlap_bit")
         .Attr<int64_t>("n_bands")
+        .Attr<int64_t>("zone_bands")
+        .Attr<double>("ground_ratio")
         .Attr<int64_t>("threads"));
