@@ -152,7 +152,7 @@ class Config:
     density: float = 500.0
     dt: float = 1.0e-4
     skin: float = 0.024
-    ground_skin: float | None = None
+    ground_skin: float | None = 0.048
     capacity_multiplier: float = 1.5
     row_headroom: int = 1
     dp_mode: int = 2

@@ -126,15 +126,20 @@ class TableBuilder:
 
     def allocate(self, position, extra_capacity: int = 0, bonded=None) -> ContactTable:
         """A table for ``position`` (host), sized from its fullest cell and rows plus head room
-        (``Config.row_headroom`` slots, ``Config.capacity_multiplier`` for cells); each
+        (``Config.row_headroom`` slots, one more for a row with ground pairs within a wider
+        ground skin, ``Config.capacity_multiplier`` for cells); each
         ``extra_capacity`` adds one slot to both row kinds and one place to the cells.
         ``bonded``: as for :meth:`rebuild`.
         """
         position = jnp.asarray(position)
-        cells, owned, reverse = (int(x) for x in _counts(self, position, bonded))
+        cells, owned, reverse, grounded = (int(x) for x in _counts(self, position, bonded))
         cfg = self.config
         cap = int(math.ceil(cells * cfg.capacity_multiplier)) + 1 + extra_capacity
-        k = max(owned + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
+        # within a ground skin wider than the skin, a row with ground pairs gains one as its
+        # disk slides over the ground's bumps or settles: one slot more for those rows
+        slack = int(self.ground_skin > cfg.skin)
+        k = max(owned + cfg.row_headroom, grounded + cfg.row_headroom + slack,
+                MIN_ROW_CAPACITY) + extra_capacity
         kr = max(reverse + cfg.row_headroom, MIN_ROW_CAPACITY) + extra_capacity
         return _build(self, position, k, kr, cap, bonded)
 
@@ -284,8 +289,11 @@ def _counts(b: TableBuilder, position, bonded=None):
     cand, forced = _with_bonded(b, cand, bonded)
     owned, reverse = _classify(b, position, cand, forced)
     if not b.n_rows:
-        return cells, 0, 0
-    return cells, jnp.max(jnp.sum(owned, axis=0)), jnp.max(jnp.sum(reverse, axis=0))
+        return cells, 0, 0, 0
+    per_row = jnp.sum(owned, axis=0)
+    on_ground = jnp.any(owned & (cand >= b.n_rows), axis=0)
+    return (cells, jnp.max(per_row), jnp.max(jnp.sum(reverse, axis=0)),
+            jnp.max(jnp.where(on_ground, per_row, 0)))
 
 
 def _smallest(cand, keep, k: int, n: int):
