@@ -139,7 +139,7 @@ def main(argv=None):
     ap.add_argument("--no-lammps", action="store_true", help="skip the peer")
     ap.add_argument("--skin", type=float, default=None, help="Config.skin [m] (default: 0.024)")
     ap.add_argument("--ground-skin", default=None, metavar="M",
-                    help="Config.ground_skin [m], or 'none' (the default: the skin)")
+                    help="Config.ground_skin [m], or 'none' (the skin; default: Config's, 0.048)")
     ap.add_argument("--lammps-steps", type=int, default=20000)
     ap.add_argument("--kernel", default="auto", choices=["auto", "native", "xla"],
                     help="Config.step_kernel (default auto: native where it builds)")

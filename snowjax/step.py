@@ -21,7 +21,6 @@ import numpy as np
 
 from .barrier import stored
 from .forces import PairEnd, pair_law
-from .neighbors import displacement_criterion
 from .params import Config, ParameterError
 from .space import strip
 from .state import ContactHistory, ErrorCode, State, System
@@ -141,8 +140,7 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             rebuilds=jnp.zeros((), jnp.int32),
         )
 
-    context = _Context(system, config, rule, n_rows, space, builder.n_bands, builder.zone_bands,
-                       builder.ground_ratio)
+    context = _Context(system, config, rule, n_rows, space, builder)
 
     def step_fn(state: State, schedule, token=None) -> State:
         params = schedule.at(state.time)
@@ -179,9 +177,7 @@ class _Context(NamedTuple):
     rule: object
     n_rows: int
     space: object
-    n_bands: int
-    zone_bands: int
-    ground_ratio: float
+    builder: TableBuilder  # the rebuild criterion's constants
 
 
 def step_kernel(config: Config, rule) -> str:
@@ -246,8 +242,7 @@ def _advance(state: State, params, ctx: _Context, token):
     displacement = state.displacement + dx
     # the criterion and the list only decide which pairs are looked at: not differentiated
     # (the sqrt in the criterion has an infinite derivative at zero displacement)
-    crit = displacement_criterion(jax.lax.stop_gradient(displacement), state.band, mobile,
-                                  ctx.n_bands, ctx.zone_bands, ctx.ground_ratio)
+    crit = ctx.builder.criterion(jax.lax.stop_gradient(displacement), state.band)
     return (position, velocity, omega, displacement, res.history, err.astype(jnp.int32), crit)
 
 
@@ -303,8 +298,10 @@ def _native_differentiable(state: State, params, ctx: _Context):
                interval=np.int64(config.formation_interval),
                rule=np.int64(isinstance(ctx.rule, SmoothRule)),
                nan_bit=np.int64(ErrorCode.NAN), overlap_bit=np.int64(ErrorCode.OVERLAP),
-               n_bands=np.int64(ctx.n_bands), zone_bands=np.int64(ctx.zone_bands),
-               ground_ratio=np.float64(ctx.ground_ratio), threads=np.int64(native.threads()))
+               n_bands=np.int64(ctx.builder.n_bands),
+               zone_bands=np.int64(ctx.builder.zone_bands),
+               ground_ratio=np.float64(ctx.builder.ground_ratio),
+               threads=np.int64(native.threads()))
     return (*out[:4], ContactHistory(*out[4:9]), out[9].astype(dtype), out[10])
 
 
