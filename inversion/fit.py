@@ -84,6 +84,8 @@ class FitSpec:
     height_mode: str = "absolute"
     floor_m_s: float = 0.5  # misfit uncertainty floor (inversion.misfit)
     warm_start: bool = False  # True: continue each slot's flow (steady flows only)
+    restart: bool = False  # True (with warm_start): every iteration starts again from the
+    # initial state, each start's iterate spun up as in iteration 1 (path-dependent flows)
     free: tuple = PARAMETERS  # parameters to fit; the others stay at their start values
     seed: int = 0
     gradient: str = "smooth"  # "smooth" (antithetic pairs) or "ad" (inversion.ad_gradient)
@@ -146,6 +148,9 @@ class FitSpec:
         if not float(self.exclusion_margin) > 0:
             raise ValueError(f"fit: exclusion_margin must be > 0 (inf: no start is excluded), "
                              f"got {self.exclusion_margin}")
+        if self.restart and not self.warm_start:
+            raise ValueError("fit: restart re-runs the warm starts' shared spin-up every "
+                             "iteration; it needs warm_start=True")
         if self.average < 2 * self.record_interval:
             raise ValueError("fit: average must span at least two record intervals")
         free = tuple(str(p) for p in self.free)
@@ -487,7 +492,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             err = np.zeros(members.shape[0], np.asarray(run_err).dtype)
             err[rows] = np.asarray(run_err)
             new_states = _put(ev.engine, prev, rows, run_states, members.shape[0])
-            states = new_states if spec.warm_start else None
+            # restart: the next iteration starts again from the initial state (shared_spinup)
+            states = new_states if spec.warm_start and not spec.restart else None
             if states is not None and err.any():
                 states = heal_states(states, err, 2 * k_p)
                 if states is None:
@@ -561,7 +567,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                 write_dataset(ds, out)
             th = to_physical(un, lo_hi)
             log(f"iteration {it + 1}/{spec.max_iter} ({elapsed:.0f} s): " + "; ".join(
-                (f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.3f}" if run[s] else
+                (f"start {s}: chi2 {loss[s]:.3f} +- {loss_std[s]:.2g}" if run[s] else
                  f"start {s}: not simulated") + f" at eta_a {th[s, 0]:.3g} eta_f "
                 f"{th[s, 1]:.3g} mu_g {th[s, 2]:.3f}{' (stopped)' if done[s] else ''}"
                 for s in range(n_s)))

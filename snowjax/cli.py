@@ -412,11 +412,12 @@ def small_fit_settings():
 
 
 def fit_settings(quick: bool):
-    """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts between iterations
-    (steady flows), or the quick protocol: the same on a 0.96 m x 2.5 m column
-    (:data:`inversion.quick_start.QUICK_COLUMN`), started from the steady flow shipped in
-    ``data/fit_quick_start.nc`` (:func:`inversion.quick_start.quick_initial`), 0.5 s of
-    relaxation and a 1 s average per iteration."""
+    """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts, every iteration
+    started again from the initial state (``restart``), or the quick protocol: the same on a
+    0.96 m x 2.5 m column (:data:`inversion.quick_start.QUICK_COLUMN`), started from the
+    steady flow shipped in ``data/fit_quick_start.nc``
+    (:func:`inversion.quick_start.quick_initial`), 0.5 s of relaxation and a 1 s average per
+    iteration."""
     from inversion.fit import FitSpec
     from inversion.quick_start import QUICK_COLUMN
 
@@ -426,10 +427,12 @@ def fit_settings(quick: bool):
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
     if quick:
         base = dataclasses.replace(base, config=base.config.replace(**QUICK_COLUMN))
-        return base, FitSpec(warm_start=True, starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
+        return base, FitSpec(warm_start=True, restart=True,
+                             starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
                              spinup=1.0, relax=0.5, average=1.0, max_iter=4, patience=3,
                              curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3)
-    return base, FitSpec(warm_start=True, spinup=60.0, relax=2.0, average=5.0, max_iter=15)
+    return base, FitSpec(warm_start=True, restart=True, spinup=60.0, relax=2.0, average=5.0,
+                         max_iter=15)
 
 
 @app.command()
@@ -464,6 +467,13 @@ def fit(
                                 "quick)"),
     average: float = typer.Option(None, "--average", help="seconds of each member's profile "
                                   "average (default: 5 s full, 1 s quick)"),
+    restart: bool = typer.Option(None, "--restart/--no-restart", help="start every iteration "
+                                 "again from the initial state (each start's iterate spun up "
+                                 "spinup - relax s, then its members relax), instead of each "
+                                 "member continuing its slot's flow: the misfit is then a "
+                                 "function of the parameters, not of the fit's path "
+                                 "(path-dependent plugs; docs/INVERSION.md). Default: "
+                                 "--restart"),
     redo_curvature: bool = typer.Option(False, "--redo-curvature", help="OUT is finished: run "
                                         "its curvature batch again, every member from the "
                                         "initial state with the full spin-up, and rewrite the "
@@ -519,7 +529,8 @@ def fit(
         if starts is not None:
             changes["starts"] = tuple(_floats(s, "starts") for s in starts.split(";") if s.strip())
         for name, v in (("max_iter", max_iter), ("pairs", pairs), ("smoothing", smoothing),
-                        ("spinup", spinup), ("relax", relax), ("average", average),
+                        ("restart", restart), ("spinup", spinup), ("relax", relax),
+                        ("average", average),
                         ("ad_window", ad_window), ("ad_windows", ad_windows),
                         ("seed", noise_seed)):
             if v is not None:
@@ -538,7 +549,9 @@ def fit(
 
             initial, source = quick_initial(), str(QUICK_START.relative_to(QUICK_START.parents[1]))
             typer.echo(f"fit: every member starts from the steady flow in {source} "
-                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
+                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
+                       + ("; every iteration starts again from it (--restart)"
+                          if spec.restart else ""))
         if warm_from is not None:
             from .io import read_result, warm_start_from_dataset
 
@@ -547,7 +560,9 @@ def fit(
             initial = warm_start_from_dataset(read_result(warm_from, attrs=()), str(warm_from))
             source = str(warm_from)
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
-                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up")
+                       f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
+                       + ("; every iteration starts again from it (--restart)"
+                          if spec.restart else ""))
         from .rollout import terminate_as_interrupt
 
         with terminate_as_interrupt():

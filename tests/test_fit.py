@@ -323,6 +323,7 @@ def test_physical_std_and_interval_are_the_mapped_law_not_the_linearisation():
     (dict(exclusion_margin=0.0), "exclusion_margin must be > 0"),
     (dict(stop_sigma=-1.0), "stop_sigma must be >= 0 and finite"),
     (dict(stop_sigma=math.inf), "stop_sigma must be >= 0 and finite"),
+    (dict(restart=True), "restart re-runs the warm starts' shared spin-up"),
 ])
 def test_fit_spec_rejects_bad_settings(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -567,6 +568,31 @@ def test_a_fit_resumed_after_every_start_stopped_runs_no_more_iterations(twin, t
     assert int(done.attrs["completed_iterations"]) == n - 1
     assert np.all(np.isnan(done["loss"].values[n - 1]))  # nothing was simulated after the stop
     assert np.isfinite(float(done["fit_loss"]))
+
+
+def test_a_resumed_restart_fit_repeats_the_iterations_of_an_uninterrupted_one(twin, tmp_path):
+    """With ``restart`` no iteration continues a flow of the one before, so a fit interrupted
+    after iteration 1 and resumed (the flows are not in the file) runs iteration 2 on the same
+    flows as the fit that ran through: the same chi2 of every member, bit for bit."""
+    _, profile, spec, base, column, _ = twin
+    spec = dataclasses.replace(spec, starts=spec.starts[:1], max_iter=2, pairs=1,
+                               warm_start=True, restart=True, curvature_pairs=1,
+                               direction_slices=False)
+
+    def stop_after_one(line):
+        if line.startswith("iteration 1/"):
+            raise KeyboardInterrupt
+
+    through = fit(profile, base, spec, out=tmp_path / "through.nc", column=column)
+    with pytest.raises(KeyboardInterrupt):
+        fit(profile, base, spec, out=tmp_path / "cut.nc", column=column, log=stop_after_one)
+    said = []
+    resumed = fit(profile, base, spec, out=tmp_path / "cut.nc", column=column, log=said.append)
+    assert said[0] == f"fit: resuming {tmp_path / 'cut.nc'} after iteration 1"
+    assert int(resumed.attrs["completed_iterations"]) == 2
+    assert np.isfinite(through["sample_loss"].values).all()
+    np.testing.assert_array_equal(resumed["sample_loss"].values, through["sample_loss"].values)
+    np.testing.assert_array_equal(resumed["u"].values, through["u"].values)
 
 
 def test_a_scan_chooses_the_starts_and_a_resumed_fit_does_not_scan_again(twin, tmp_path):
@@ -1221,6 +1247,44 @@ def test_the_first_iteration_spins_up_each_start_once_then_relaxes_its_members(m
     assert transient == spec.spinup and states is None  # the spec's start, each member alone
     assert "iteration 1: the spin-up of start(s) 1 failed; every member spins up 3 s on its " \
            "own" in lines
+
+
+def test_a_restarted_fit_spins_up_every_iteration_from_the_initial_state(monkeypatch,
+                                                                         tmp_path):
+    """With ``restart``, every iteration is run as iteration 1: each start's iterate spins up
+    ``spinup - relax`` s from the initial state, then its members relax ``relax`` s from that
+    flow. No member continues a flow of an earlier iteration, as each slot does without it
+    (a plug slowed at one iterate stays slow at the next: docs/RESULTS.md, session 35)."""
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default
+    from snowjax.cli import small_fit_settings
+
+    monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
+    base, spec = small_fit_settings()
+    spec = dataclasses.replace(spec, starts=((0.1, 1.0, 0.3), (0.2, 2.0, 0.4)), max_iter=3,
+                               pairs=2, direction_slices=False, warm_start=True, spinup=3.0,
+                               relax=1.0, patience=5)
+    per = 2 * spec.pairs
+    for restart in (True, False):
+        _BowlEvaluator.calls, _BowlEvaluator.spins, _BowlEvaluator.transients = [], [], []
+        _BowlEvaluator.fail_spin = False
+        ds = fit(load_default("front"), base, dataclasses.replace(spec, restart=restart),
+                 out=tmp_path / f"fit_{restart}.nc")
+        iterates = ds["u"].values[: spec.max_iter]
+        assert np.isfinite(iterates).all() and not ds["converged"].values[:2].any()
+        spins = _BowlEvaluator.spins
+        assert len(spins) == (spec.max_iter if restart else 1)
+        for it, (centres, states, seconds) in enumerate(spins):
+            np.testing.assert_allclose(centres, iterates[it])
+            assert states is None and seconds == pytest.approx(spec.spinup - spec.relax)
+        for it in range(spec.max_iter):
+            transient, states = _BowlEvaluator.transients[it]
+            assert transient == spec.relax
+            # each member's flow: its start's iterate of this iteration, spun up from the start
+            # (restart), or the same slot's flow of the iteration before (it iterations run)
+            np.testing.assert_array_equal(states["ran"], 0 if restart else it)
+            if restart or it == 0:
+                np.testing.assert_allclose(states["u"], np.repeat(iterates[it], per, axis=0))
 
 
 def test_a_start_stalls_when_its_recent_improvement_is_within_the_noise():
