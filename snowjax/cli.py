@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -576,8 +577,15 @@ def fit(
         typer.echo(f"interrupted; the iterates so far are in {out} (rerun to resume)")
         raise typer.Exit(130) from None
     path = plot_fit(ds, png if png is not None else out.with_suffix(".png"))
-    typer.echo("fit: " + ", ".join(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + '_std']):.2g}"
-                                   for k in ("eta_a", "eta_f", "mu_g"))
+
+    def stated(k):  # where the data leave k open, the prior box's interval says how open
+        text = f"{k} = {float(ds[k]):.3g} +- {float(ds[k + '_std']):.2g}"
+        if not math.isfinite(float(ds[k + "_std"])) and f"{k}_posterior_lo" in ds:
+            text += (f" (prior box: 95 % in {float(ds[k + '_posterior_lo']):.3g} .. "
+                     f"{float(ds[k + '_posterior_hi']):.3g})")
+        return text
+
+    typer.echo("fit: " + ", ".join(stated(k) for k in ("eta_a", "eta_f", "mu_g"))
                + f"; wrote {out} and {path}")
 
 

@@ -4,6 +4,7 @@ curvature fit, settings validation, the result file with resume, and the twin ex
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -950,6 +951,14 @@ def test_a_run_file_is_a_fit_target_from_the_command_line(run_file, tmp_path):
     assert fitted.attrs["profile_truth_mu_g"] == "0.5"
     assert int(fitted.attrs["completed_iterations"]) == 1
     assert load_profile(truth).height.size == prof.height.size  # the loader takes the same path
+    # the last line: each value with its std, and where the data leave it open, the box's
+    last = res.output.strip().splitlines()[-1]
+    for k in ("eta_a", "eta_f", "mu_g"):
+        std = float(fitted[f"{k}_std"])
+        box = (f" (prior box: 95 % in {float(fitted[k + '_posterior_lo']):.3g} .. "
+               f"{float(fitted[k + '_posterior_hi']):.3g})") if not math.isfinite(std) else ""
+        assert re.search(re.escape(f"{k} = {float(fitted[k]):.3g} +- {std:.2g}{box}") + "[,;]",
+                         last), last
 
 
 def test_a_fit_that_cannot_reach_its_data_claims_nothing_from_the_command_line(run_file,
