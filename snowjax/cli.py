@@ -461,8 +461,9 @@ def fit(
                                    "state in this result file (e.g. a `snowjax reproduce` "
                                    "scenario of the same column and seed) instead of the cold "
                                    "start"),
-    spinup: float = typer.Option(None, "--spinup", help="seconds run before the first average "
-                                 "(default: 60 s full, 1 s quick)"),
+    spinup: float = typer.Option(None, "--spinup", help="seconds from the initial state to "
+                                 "each iteration's average (--restart), or to the first one "
+                                 "(--no-restart) (default: 60 s full, 1 s quick)"),
     relax: float = typer.Option(None, "--relax", help="seconds each member runs at its new "
                                 "parameters before its average (default: 2 s full, 0.5 s "
                                 "quick)"),

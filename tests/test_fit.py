@@ -1064,6 +1064,10 @@ class _BowlEvaluator:
         self.spec, self.n_data, self.profile = spec, 20, profile
         self.engine, self.chunk_wall = _Engine(), 0.0
 
+    def warm_states(self, ws, batch):  # the initial state: marked, so a test can tell it
+        return {"ran": np.zeros(batch), "u": np.full((batch, 3), np.nan),
+                "initial": np.ones(batch)}
+
     def spin(self, u, states=None, seconds=1.0):
         u = np.asarray(u, float)
         _BowlEvaluator.spins.append((u.copy(), states, seconds))
@@ -1278,14 +1282,15 @@ def test_a_restarted_fit_spins_up_every_iteration_from_the_initial_state(monkeyp
         _BowlEvaluator.calls, _BowlEvaluator.spins, _BowlEvaluator.transients = [], [], []
         _BowlEvaluator.fail_spin = False
         ds = fit(load_default("front"), base, dataclasses.replace(spec, restart=restart),
-                 out=tmp_path / f"fit_{restart}.nc")
+                 out=tmp_path / f"fit_{restart}.nc", initial=object())
         iterates = ds["u"].values[: spec.max_iter]
         assert np.isfinite(iterates).all() and not ds["converged"].values[:2].any()
         spins = _BowlEvaluator.spins
         assert len(spins) == (spec.max_iter if restart else 1)
         for it, (centres, states, seconds) in enumerate(spins):
             np.testing.assert_allclose(centres, iterates[it])
-            assert states is None and seconds == pytest.approx(spec.spinup - spec.relax)
+            np.testing.assert_array_equal(states["initial"], 1)  # from the initial state
+            assert seconds == pytest.approx(spec.spinup - spec.relax)
         for it in range(spec.max_iter):
             transient, states = _BowlEvaluator.transients[it]
             assert transient == spec.relax
