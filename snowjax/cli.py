@@ -546,14 +546,14 @@ def fit(
                       else "")
                    + (" [quick: a 0.96 m long column]" if quick else ""))
         initial, source = None, ""
+        again = "; every iteration starts again from it (--restart)" if spec.restart else ""
         if warm_from is None and quick:
             from inversion.quick_start import QUICK_START, quick_initial
 
             initial, source = quick_initial(), str(QUICK_START.relative_to(QUICK_START.parents[1]))
             typer.echo(f"fit: every member starts from the steady flow in {source} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
-                       + ("; every iteration starts again from it (--restart)"
-                          if spec.restart else ""))
+                       + again)
         if warm_from is not None:
             from .io import read_result, warm_start_from_dataset
 
@@ -563,8 +563,7 @@ def fit(
             source = str(warm_from)
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
-                       + ("; every iteration starts again from it (--restart)"
-                          if spec.restart else ""))
+                       + again)
         from .rollout import terminate_as_interrupt
 
         with terminate_as_interrupt():
