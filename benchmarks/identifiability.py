@@ -4,7 +4,8 @@
 Two slices of n x n members each, through the centre u*: (ln eta_a, ln eta_f) at the centre's
 mu_g, and (ln eta_f, logit mu_g) at its eta_a, each coordinate u* +- span. All 2 n^2 members run
 as one batch of :class:`inversion.fit.Evaluator` with the fit's own protocol (``snowjax fit``'s
-settings; ``--quick``: the 0.96 m column from ``data/fit_quick_start.nc``). Writes
+settings; ``--quick``: the 0.96 m column from ``data/fit_quick_start.nc``, or for the tail
+from ``data/fit_quick_tail_start.nc`` with the quick tail's protocol). Writes
 ``OUT.nc`` (the grids) and ``OUT.png`` (log10 chi2 contours, the centre marked) and ends with
 one JSON line: per slice, the lowest chi2, where it lies, and the principal axes of a quadratic
 fitted to the slice (the fixed combination and the free one, with their curvatures).
@@ -67,8 +68,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, required=True, help="OUT.nc and OUT.png")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--fit", type=Path, help="centre on this fit file's best values")
-    ap.add_argument("--center", help="eta_a,eta_f,mu_g (default: the quick start's, i.e. the "
-                                     "full-size front fit's)")
+    ap.add_argument("--center", help="eta_a,eta_f,mu_g (default: the quick start's: the "
+                                     "full-size front fit's, or scenario 7's for the tail)")
     ap.add_argument("--n", type=int, default=5, help="points per axis (>= 3)")
     ap.add_argument("--span", type=float, default=1.5, help="half-width in u")
     ap.add_argument("--cpu-devices", type=int, default=2)
@@ -80,7 +81,8 @@ def main(argv=None):
                                                   "protocol's)")
     a = ap.parse_args(argv)
     if a.warm_from is not None and a.quick:
-        ap.error("--warm-from is for full size; --quick starts from data/fit_quick_start.nc")
+        ap.error("--warm-from is for full size; --quick starts from the shipped steady flow "
+                 "(data/fit_quick_start.nc, the tail's data/fit_quick_tail_start.nc)")
     if a.warm_from is not None and not a.warm_from.is_file():
         ap.error(f"--warm-from: no such file {a.warm_from}")
     if a.n < 3:
@@ -99,7 +101,8 @@ def main(argv=None):
     from snowjax.plot import plot_identifiability
 
     prof = load_default(a.profile) if a.profile in DEFAULT_PROFILES else load_profile(a.profile)
-    base, spec = fit_settings(a.quick)
+    target = "tail" if a.profile == "tail" else "front"
+    base, spec = fit_settings(a.quick, target)
     for name in ("spinup", "average"):
         if getattr(a, name) is not None:
             try:
@@ -112,11 +115,11 @@ def main(argv=None):
     elif a.center is not None:
         centre = [float(v) for v in a.center.split(",")]
     else:
-        centre = list(QUICK_START_PARAMETERS)
+        centre = list(QUICK_START_PARAMETERS[target])
     u_star = to_unconstrained(np.array(centre), spec.mu_bounds)
     members = grid(u_star, a.n, a.span)
     ev = Evaluator(prof, base, spec)
-    initial = quick_initial() if a.quick else None
+    initial = quick_initial(target) if a.quick else None
     if a.warm_from is not None:
         from snowjax.io import read_result, warm_start_from_dataset
 

@@ -58,6 +58,9 @@ __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "stalle
 
 GRADIENTS = ("smooth", "ad")
 
+EXCLUSION_RUN = 2
+"""Iterations running in which a start must trail the leader to stop (:func:`excluded_starts`)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class FitSpec:
@@ -574,7 +577,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             if excluded.any():
                 log(f"start(s) {', '.join(str(s) for s in np.flatnonzero(excluded))} stopped: "
                     f"chi2 - 2 std above the leader's chi2 + 2 std by more than "
-                    f"{spec.exclusion_margin:g} in each of the last 2 iterations: the data "
+                    f"{spec.exclusion_margin:g} in each of the last {EXCLUSION_RUN} iterations: "
+                    "the data "
                     f"reject its iterate against the leader's by more than "
                     f"{spec.exclusion_margin:g} in -2 ln L (docs/INVERSION.md, 'Stopping')")
             if done.all():
@@ -730,7 +734,7 @@ def stalled_starts(loss, loss_std, patience: int, rel_tol: float, sigma: float) 
     return out
 
 
-def excluded_starts(loss, loss_std, margin: float, run: int = 2) -> np.ndarray:
+def excluded_starts(loss, loss_std, margin: float, run: int = EXCLUSION_RUN) -> np.ndarray:
     """[S] bool, the starts the data reject against the leader: in each of the last ``run``
     iterations of ``loss``, ``loss_std`` [I, S] (NaN: not simulated), the start's chi2 - 2 std
     exceeds the chi2 + 2 std of that iteration's lowest start by more than ``margin``. Since

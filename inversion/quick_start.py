@@ -1,10 +1,13 @@
-"""The steady flow that ``snowjax fit --quick`` starts from: ``data/fit_quick_start.nc``.
+"""The steady flows that ``snowjax fit --quick`` starts from, one per default profile.
 
 A 0.96 m long, 2.5 m deep column (the full depth, so the flow reaches the field profiles'
-speeds; a third of the full length, so a fit takes minutes), run to steady state at the
-full-size front fit's (eta_a, eta_f, mu_g) with the fit's smooth rule. Remake it with::
+speeds; a third of the full length, so a fit takes minutes), run to steady state with the
+fit's smooth rule: for the front at the full-size front fit's (eta_a, eta_f, mu_g)
+(``data/fit_quick_start.nc``), for the tail at scenario 7's, the paper's plug
+(``data/fit_quick_tail_start.nc``). Remake them with::
 
-    python -m inversion.quick_start [--out data/fit_quick_start.nc] [--overwrite]
+    python -m inversion.quick_start [--target front|tail] [--out FILE] [--overwrite]
+    python -m inversion.quick_start --target tail --seed 1 --out tail_seed1.nc  # another packing
 """
 
 from __future__ import annotations
@@ -17,60 +20,120 @@ from .profiles import DATA_DIR
 QUICK_COLUMN = dict(length=0.96, height=2.5)
 """The quick fit's column [m]: full depth, a third of the full length."""
 
-QUICK_START = DATA_DIR / "fit_quick_start.nc"
-"""The shipped steady state (final particle state of :func:`quick_start_spec`)."""
+QUICK_STARTS = {"front": DATA_DIR / "fit_quick_start.nc",
+                "tail": DATA_DIR / "fit_quick_tail_start.nc"}
+"""The shipped steady states by default profile (final particle state of
+:func:`quick_start_spec`)."""
 
-QUICK_START_PARAMETERS = (0.150, 2.86, 0.338)
-"""(eta_a, eta_f, mu_g) of the steady state: the full-size front fit (docs/RESULTS.md)."""
+QUICK_START_PARAMETERS = {"front": (0.150, 2.86, 0.338), "tail": (10.0, 0.1, 0.35)}
+"""(eta_a, eta_f, mu_g) of each steady state: the full-size front fit (docs/RESULTS.md) and
+scenario 7 (the paper's match of the tail; ``tests/test_quick_start.py`` checks the copy)."""
+
+_V_INI = {"front": 1.0, "tail": 10.0}  # m/s: scenario 1's and scenario 7's initial velocity
 
 
-def quick_start_spec():
-    """The :class:`snowjax.spec.RunSpec` whose final state is :data:`QUICK_START`."""
+def check_target(target: str) -> str:
+    """``target`` if it names a shipped state (``"front"`` or ``"tail"``); else ValueError."""
+    if target not in QUICK_STARTS:
+        raise ValueError(f"the quick fit's target must be one of {sorted(QUICK_STARTS)}, "
+                         f"got {target!r}")
+    return target
+
+
+def quick_start_spec(target: str = "front", seed: int = 0):
+    """The :class:`snowjax.spec.RunSpec` whose final state is ``QUICK_STARTS[target]``.
+
+    Args:
+      target: ``"front"`` or ``"tail"``.
+      seed: packing seed; the shipped states are seed 0's, the quick fit's packing (another
+        seed's state starts ``snowjax fit --quick --seed N --warm-from FILE``).
+
+    Example::
+
+        spec = quick_start_spec("tail")  # scenario 7 on the quick column
+    """
     from snowjax.params import Config
     from snowjax.setup import Start
     from snowjax.spec import RunSpec
 
-    eta_a, eta_f, mu_g = QUICK_START_PARAMETERS
+    eta_a, eta_f, mu_g = QUICK_START_PARAMETERS[check_target(target)]
+    name = "fit quick start" if target == "front" else f"fit quick start ({target})"
+    name += f" (seed {seed})" if seed else ""
     return RunSpec(config=Config(**QUICK_COLUMN), rule="smooth", width=0.05, eta_a=eta_a,
-                   eta_f=eta_f, ground_friction=mu_g, start=Start(v_ini=1.0), t_min=20.0,
-                   t_max=150.0, record_duration=5.0, steady_window=10.0, seed=0,
-                   name="fit quick start")
+                   eta_f=eta_f, ground_friction=mu_g, start=Start(v_ini=_V_INI[target]),
+                   t_min=20.0, t_max=150.0, record_duration=5.0, steady_window=10.0, seed=seed,
+                   name=name)
 
 
-def make_quick_start(out: str | Path = QUICK_START, overwrite: bool = False,
-                     progress: bool = True):
-    """Run :func:`quick_start_spec` to steady state and write it, final state included, to
-    ``out``; returns the Dataset written. Resumes an interrupted run."""
+def make_quick_start(out: str | Path | None = None, overwrite: bool = False,
+                     progress: bool = True, target: str = "front", seed: int = 0):
+    """Run :func:`quick_start_spec` to steady state and write it, final state included.
+
+    Args:
+      out: the result file; default ``QUICK_STARTS[target]`` (seed 0 only: another packing
+        must not replace a shipped state).
+      overwrite: run again over a finished file. progress: a progress line.
+      target: ``"front"`` or ``"tail"``. seed: packing seed.
+
+    Returns the Dataset written. Resumes an interrupted run.
+
+    Example::
+
+        make_quick_start("tail_seed1.nc", target="tail", seed=1)  # about 20 s on 2 cores
+    """
     from snowjax.io import add_final_state
     from snowjax.rollout import Record
     from snowjax.run import run_to_file
 
-    _, ds = run_to_file(quick_start_spec(), out, progress=progress, overwrite=overwrite,
-                        record=Record(state=True),
+    shipped = QUICK_STARTS[check_target(target)]
+    out = shipped if out is None else Path(out)
+    if seed != 0 and out.resolve() in {p.resolve() for p in QUICK_STARTS.values()}:
+        raise ValueError(f"seed {seed}: give another output file than {out} (the shipped "
+                         "states are packing 0's)")
+    _, ds = run_to_file(quick_start_spec(target, seed), out, progress=progress,
+                        overwrite=overwrite, record=Record(state=True),
                         finish=lambda res, ds: add_final_state(ds, res.final_state,
                                                                res.final_mobile))
     return ds
 
 
-def quick_initial():
-    """The shipped steady state as a :class:`snowjax.engine.WarmStart` (the quick fit's start).
+def quick_initial(target: str = "front"):
+    """A shipped steady state as a :class:`snowjax.engine.WarmStart` (the quick fit's start).
 
-    Raises FileNotFoundError naming the command that makes it when the file is missing."""
+    Args:
+      target: ``"front"`` or ``"tail"``.
+
+    Raises FileNotFoundError naming the command that makes it when the file is missing.
+
+    Example::
+
+        ws = quick_initial("tail")  # ws.time: s, ws.position: [N, 2] m
+    """
     from snowjax.io import read_result, warm_start_from_dataset
 
-    if not QUICK_START.is_file():
-        raise FileNotFoundError(f"{QUICK_START} is missing; make it with "
-                                "`python -m inversion.quick_start` (minutes)")
-    return warm_start_from_dataset(read_result(QUICK_START, attrs=()), str(QUICK_START))
+    path = QUICK_STARTS[check_target(target)]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing; make it with "
+                                f"`python -m inversion.quick_start --target {target}` (minutes)")
+    return warm_start_from_dataset(read_result(path, attrs=()), str(path))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=QUICK_START)
+    ap.add_argument("--target", choices=sorted(QUICK_STARTS), default="front")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: data/fit_quick_start.nc (front), "
+                         "data/fit_quick_tail_start.nc (tail)")
+    ap.add_argument("--seed", type=int, default=0, help="packing seed (another than 0 needs "
+                    "--out)")
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
-    ds = make_quick_start(a.out, overwrite=a.overwrite)
-    print(f"{a.out}: status {ds.attrs['status']}, steady at t = {ds.attrs['steady_time_s']:.3g} s"
+    out = QUICK_STARTS[a.target] if a.out is None else a.out
+    try:
+        ds = make_quick_start(out, overwrite=a.overwrite, target=a.target, seed=a.seed)
+    except ValueError as e:
+        ap.error(str(e))
+    print(f"{out}: status {ds.attrs['status']}, steady at t = {ds.attrs['steady_time_s']:.3g} s"
           f", flow height {ds.attrs.get('flow_height_m', float('nan')):.3g} m")
 
 

@@ -22,14 +22,11 @@ import inversion
 from inversion.directions import constrained_directions
 from inversion.fit import fit, partial_uncertainties, plot_fit
 from inversion.profiles import load_default
+from inversion.quick_start import quick_initial
 from snowjax.cli import fit_settings
 from snowjax.io import read_dataset
 
 TEST = os.environ.get("SNOWJAX_NOTEBOOK_QUICK") == "1"  # tests: seconds, not minutes
-base, spec = fit_settings(quick=True)  # quick=False: full size (15 min or more on 2 cores)
-if TEST:
-    spec = dataclasses.replace(spec, max_iter=2, pairs=1, curvature_pairs=5, spinup=0.5,
-                               average=0.3)
 """
 
 
@@ -55,6 +52,9 @@ else:
     print(f"{full} is not in this installation (it ships with the repository)")
 """
 
+QUICK_FILES = {"front": "data/fit_quick_start.nc", "tail": "data/fit_quick_tail_start.nc"}
+
+
 def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
     nb = nbf.v4.new_notebook()
     nb.cells = [
@@ -76,12 +76,17 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             'plt.xlabel("velocity [m/s]")\nplt.ylabel("height [m]")\nplt.title(profile.name)\n'
             'plt.show()'),
         nbf.v4.new_markdown_cell(
-            "The quick settings fit on a 0.96 m long, full-depth column started from the "
-            "steady flow shipped in `data/fit_quick_start.nc`, with short relaxations and "
-            "averages, so the fitted numbers demonstrate the method and its diagnostics; the "
-            "full-size result below is the fit of the field profile."),
+            "The quick settings (`snowjax fit --quick`) fit on a 0.96 m long, full-depth "
+            f"column started from the steady flow shipped in `{QUICK_FILES[which]}`, with "
+            "relaxations and averages of seconds, so the fit takes minutes; the full-size "
+            "result below is the fit at the paper's size."),
         nbf.v4.new_code_cell(
-            f'ds = fit(profile, base, spec, out="fit_{which}.nc", log=print)\n'
+            f'base, spec = fit_settings(quick=True, target="{which}")  # quick=False: full size\n'
+            "if TEST:\n"
+            "    spec = dataclasses.replace(spec, max_iter=2, pairs=1, curvature_pairs=5,\n"
+            "                               spinup=0.5, relax=0.2, average=0.3)\n"
+            f'ds = fit(profile, base, spec, out="fit_{which}.nc", log=print,\n'
+            f'         initial=quick_initial("{which}"), initial_source="{QUICK_FILES[which]}")\n'
             'for k in ("eta_a", "eta_f", "mu_g"):\n'
             '    print(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + \'_std\']):.2g}")'),
         nbf.v4.new_markdown_cell(

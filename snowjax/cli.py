@@ -412,28 +412,44 @@ def small_fit_settings():
                          curvature_step=0.8, pairs=3, learning_rate=0.3)
 
 
-def fit_settings(quick: bool):
+def fit_settings(quick: bool, target: str = "front"):
     """(RunSpec, FitSpec) of ``snowjax fit``: full size with warm starts, every iteration
     started again from the initial state (``restart``), or the quick protocol: the same on a
     0.96 m x 2.5 m column (:data:`inversion.quick_start.QUICK_COLUMN`), started from the
-    steady flow shipped in ``data/fit_quick_start.nc``
-    (:func:`inversion.quick_start.quick_initial`), 0.5 s of relaxation and a 1 s average per
-    iteration."""
+    steady flow shipped for ``target`` (:func:`inversion.quick_start.quick_initial`).
+
+    Args:
+      quick: the quick column and protocol.
+      target: ``"front"`` (a 1 s spin-up: each iterate 0.5 s, its members 0.5 s more, then a
+        1 s average, from the fast sheared flow) or ``"tail"`` (a 20 s spin-up: each iterate
+        14 s, its members 6 s more, then an 8 s average, from scenario 7's plug, which takes
+        seconds to settle at new parameters; docs/INVERSION.md, "The quick tail"); only read
+        when ``quick``.
+
+    Example::
+
+        base, spec = fit_settings(quick=True, target="tail")
+    """
     from inversion.fit import FitSpec
-    from inversion.quick_start import QUICK_COLUMN
+    from inversion.quick_start import QUICK_COLUMN, QUICK_START_PARAMETERS, check_target
 
     from .setup import Start
     from .spec import RunSpec
 
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
-    if quick:
-        base = dataclasses.replace(base, config=base.config.replace(**QUICK_COLUMN))
+    if not quick:
+        return base, FitSpec(warm_start=True, restart=True, spinup=60.0, relax=2.0,
+                             average=5.0, max_iter=15)
+    base = dataclasses.replace(base, config=base.config.replace(**QUICK_COLUMN))
+    if check_target(target) == "tail":  # scenario 7, and a second point in the plug band
         return base, FitSpec(warm_start=True, restart=True,
-                             starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
-                             spinup=1.0, relax=0.5, average=1.0, max_iter=4, patience=3,
-                             curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3)
-    return base, FitSpec(warm_start=True, restart=True, spinup=60.0, relax=2.0, average=5.0,
-                         max_iter=15)
+                             starts=(QUICK_START_PARAMETERS["tail"], (3.0, 0.05, 0.4)),
+                             spinup=20.0, relax=6.0, average=8.0, max_iter=6, patience=3,
+                             curvature_pairs=4, smoothing=0.15, pairs=2, learning_rate=0.15)
+    return base, FitSpec(warm_start=True, restart=True,
+                         starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
+                         spinup=1.0, relax=0.5, average=1.0, max_iter=4, patience=3,
+                         curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3)
 
 
 @app.command()
@@ -443,7 +459,12 @@ def fit(
     out: Path = typer.Option(..., "--out", help="output netCDF file (resumed if it exists)"),
     quick: bool = typer.Option(False, "--quick", help="a 0.96 m long, full-depth column "
                                "started from the steady flow in data/fit_quick_start.nc "
-                               "(minutes)"),
+                               "(the tail: scenario 7's plug in "
+                               "data/fit_quick_tail_start.nc) (minutes)"),
+    quick_from: str = typer.Option(None, "--quick-from", help="with --quick: the shipped "
+                                   "steady flow (unless --warm-from) and the protocol: front "
+                                   "(a fast sheared flow) | tail (a slow plug); default: tail "
+                                   "for the 'tail' profile, front for every other"),
     png: Path = typer.Option(None, "--png", help="figure of the fit (default: OUT with .png)"),
     starts: str = typer.Option(None, "--starts", help="starts 'eta_a,eta_f,mu_g;...' (run "
                                "together as one batch)"),
@@ -463,12 +484,14 @@ def fit(
                                    "start"),
     spinup: float = typer.Option(None, "--spinup", help="seconds from the initial state to "
                                  "each iteration's average (--restart), or to the first one "
-                                 "(--no-restart) (default: 60 s full, 1 s quick)"),
+                                 "(--no-restart) (default: 60 s full, 1 s quick, 20 s "
+                                 "quick tail)"),
     relax: float = typer.Option(None, "--relax", help="seconds each member runs at its new "
                                 "parameters before its average (default: 2 s full, 0.5 s "
-                                "quick)"),
+                                "quick, 6 s quick tail)"),
     average: float = typer.Option(None, "--average", help="seconds of each member's profile "
-                                  "average (default: 5 s full, 1 s quick)"),
+                                  "average (default: 5 s full, 1 s quick, 8 s quick "
+                                  "tail)"),
     restart: bool = typer.Option(None, "--restart/--no-restart", help="start every iteration "
                                  "again from the initial state (each start's iterate spun up "
                                  "spinup - relax s, then its members relax), instead of each "
@@ -510,7 +533,17 @@ def fit(
 
     try:
         prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
-        base, spec = fit_settings(quick)
+        if quick_from is not None and not quick:
+            _fail("--quick-from needs --quick")
+        if quick_from not in (None, "front", "tail"):
+            _fail(f"--quick-from must be front or tail, got {quick_from!r}")
+        if quick and warm_from is None and seed != 0:
+            _fail(f"--quick --seed {seed} needs --warm-from: the shipped steady flows are "
+                  "packing 0's; make packing "
+                  f"{seed}'s with `python -m inversion.quick_start --target TARGET --seed "
+                  f"{seed} --out FILE` and pass --warm-from FILE")
+        target = quick_from or ("tail" if profile == "tail" else "front")
+        base, spec = fit_settings(quick, target)
         base = dataclasses.replace(base, seed=seed)
         changes = {"height_mode": height_mode, "gradient": gradient,
                    "direction_slices": direction_slices}
@@ -548,9 +581,10 @@ def fit(
         initial, source = None, ""
         again = "; every iteration starts again from it (--restart)" if spec.restart else ""
         if warm_from is None and quick:
-            from inversion.quick_start import QUICK_START, quick_initial
+            from inversion.quick_start import QUICK_STARTS, quick_initial
 
-            initial, source = quick_initial(), str(QUICK_START.relative_to(QUICK_START.parents[1]))
+            path = QUICK_STARTS[target]
+            initial, source = quick_initial(target), str(path.relative_to(path.parents[1]))
             typer.echo(f"fit: every member starts from the steady flow in {source} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
                        + again)

@@ -709,6 +709,7 @@ def test_plot_command_draws_a_fit_file(twin, tmp_path):
     (["front", "--relax", "0"], "relax must be > 0, got 0"),
     (["front", "--noise-seed", "-1"], "seed must be an integer >= 0, got -1"),
     (["front", "--average", "0.01"], "average must span at least two record intervals"),
+    (["front", "--quick-from", "middle"], "--quick-from must be front or tail, got 'middle'"),
 ])
 def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
     import xarray as xr
@@ -723,6 +724,61 @@ def test_fit_command_rejects_bad_input_clearly(args, match, tmp_path):
                                    "--cpu-devices", "0"])
     assert res.exit_code == 2, res.output
     assert match in res.output
+
+
+@pytest.mark.parametrize("args, target, source", [
+    (["front"], "front", None), (["tail"], "tail", None),
+    (["{profile}", "--quick-from", "tail"], "tail", None), (["{profile}"], "front", None),
+    (["tail", "--quick-from", "front"], "front", None),
+    (["tail", "--warm-from", "{front}"], "tail", "{front}"),
+])
+def test_a_quick_fit_starts_from_its_profiles_shipped_flow_with_its_protocol(
+        args, target, source, tmp_path, monkeypatch):
+    """``--quick`` picks the shipped steady flow and protocol by profile: the tail's plug for
+    the tail (or ``--quick-from tail``), the front's sheared flow for every other profile;
+    ``--warm-from`` replaces the flow and keeps the protocol."""
+    from typer.testing import CliRunner
+
+    import inversion.fit as fit_module
+    from inversion.profiles import load_default, save_profile
+    from inversion.quick_start import QUICK_STARTS, quick_initial
+    from snowjax.cli import app, fit_settings
+
+    profile = tmp_path / "p.csv"
+    save_profile(load_default("tail"), profile)
+    seen = {}
+
+    def capture(prof, base, spec, **kw):
+        seen.update(base=base, spec=spec, source=kw["initial_source"], initial=kw["initial"])
+        raise ValueError("captured")
+
+    monkeypatch.setattr(fit_module, "fit", capture)
+    args = [a.format(profile=profile, front=QUICK_STARTS["front"]) for a in args]
+    res = CliRunner().invoke(app, ["fit", *args, "--out", str(tmp_path / "f.nc"), "--quick",
+                                   "--cpu-devices", "0"])
+    assert res.exit_code == 2 and "captured" in res.output, res.output
+    base, spec = fit_settings(quick=True, target=target)
+    assert seen["spec"] == spec and seen["base"] == base
+    expected = (source.format(front=QUICK_STARTS["front"]) if source
+                else f"data/{QUICK_STARTS[target].name}")
+    assert seen["source"] == expected
+    shipped = quick_initial("front" if expected.endswith("fit_quick_start.nc") else "tail")
+    assert seen["initial"].time == shipped.time
+    np.testing.assert_array_equal(seen["initial"].position, shipped.position)
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--quick-from", "tail"], "--quick-from needs --quick"),
+    (["--quick", "--seed", "1"], "--quick --seed 1 needs --warm-from"),
+])
+def test_quick_options_that_cannot_work_are_refused(args, match, tmp_path):
+    from typer.testing import CliRunner
+
+    from snowjax.cli import app
+
+    res = CliRunner().invoke(app, ["fit", "tail", *args, "--out", str(tmp_path / "f.nc"),
+                                   "--cpu-devices", "0"])
+    assert res.exit_code == 2 and match in res.output, res.output
 
 
 # -- starting a fit from a stored steady state ------------------------------------------------

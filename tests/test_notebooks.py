@@ -35,4 +35,7 @@ def test_notebook_executes_and_shows_a_figure(name, tmp_path, monkeypatch):
         assert set(np.asarray(ds["status"]).ravel().astype(str)) <= set(DONE)
     else:
         assert json.loads(ds.attrs["snowjax_fit"])["max_iter"] == 2
+        # from the profile's own shipped steady flow (the front's sheared flow, the tail's plug)
+        shipped = "fit_quick_tail_start.nc" if name == "fit_tail.ipynb" else "fit_quick_start.nc"
+        assert ds.attrs["initial_state"] == f"data/{shipped}"
         assert ds.attrs["status"] == "complete" and np.isfinite(float(ds["fit_loss"]))

@@ -1,26 +1,31 @@
-"""The steady flow shipped for quick fits (data/fit_quick_start.nc): made by the repository's
-command from today's settings, on the column the quick fit builds, steady, and in the field
-profiles' speed range."""
+"""The steady flows shipped for quick fits (data/fit_quick_start.nc for the front,
+data/fit_quick_tail_start.nc for the tail): made by the repository's command from today's
+settings, on the column the quick fit builds, steady, and in their profile's speed range."""
 
 
 import numpy as np
 import pytest
 
-from inversion.quick_start import QUICK_START, quick_initial, quick_start_spec
+from inversion.quick_start import QUICK_STARTS, quick_initial, quick_start_spec
 from snowjax.io import read_dataset, spec_from_json
 
+TARGETS = sorted(QUICK_STARTS)
 
-@pytest.fixture(scope="module")
-def shipped():
-    assert QUICK_START.is_file(), "make it with `python -m inversion.quick_start`"
-    return read_dataset(QUICK_START)
+
+@pytest.fixture(scope="module", params=TARGETS)
+def shipped(request):
+    target = request.param
+    path = QUICK_STARTS[target]
+    assert path.is_file(), f"make it with `python -m inversion.quick_start --target {target}`"
+    return target, read_dataset(path)
 
 
 def test_the_shipped_state_is_what_the_command_makes_today(shipped):
     # the same spec as `python -m inversion.quick_start` would run now (else: remake the file);
     # compared as RunSpecs, so options added since the file was made count at their defaults
-    assert spec_from_json(shipped.attrs["snowjax_spec"]) == quick_start_spec()
-    assert shipped.attrs["status"] == "complete"  # passed the steady-state test
+    target, ds = shipped
+    assert spec_from_json(ds.attrs["snowjax_spec"]) == quick_start_spec(target)
+    assert ds.attrs["status"] == "complete"  # passed the steady-state test
 
 
 def test_the_shipped_state_is_the_quick_fits_column(shipped):
@@ -28,21 +33,53 @@ def test_the_shipped_state_is_the_quick_fits_column(shipped):
     from snowjax.cli import fit_settings
     from snowjax.setup import build_column
 
-    base, _ = fit_settings(quick=True)
+    target, _ = shipped
+    base, _ = fit_settings(quick=True, target=target)
     column = build_column(base.config, base.seed)
-    ws = quick_initial()
+    ws = quick_initial(target)
     np.testing.assert_allclose(np.sort(ws.radius), np.sort(np.asarray(column.system.radius)),
                                rtol=1e-6)
     assert ws.position.shape == (column.system.radius.shape[0], 2)
 
 
-def test_the_shipped_flow_is_in_the_front_profiles_speed_range(shipped):
-    """The front profile spans 9-33 m/s over its dense layer: the steady flow reaches it."""
+def test_the_shipped_flow_is_in_its_profiles_speed_range(shipped):
+    """The front profile spans 9-33 m/s over its dense layer, the tail is a 2 m/s plug: each
+    steady flow reaches its profile's range, over the full depth."""
     from inversion.profiles import load_default
 
-    front = load_default("front")
-    v = shipped["velocity"].values
+    target, ds = shipped
+    prof = load_default(target)
+    v = ds["velocity"].values
     v = v[np.isfinite(v)]
-    assert v.max() > 0.8 * front.velocity.max()
-    assert v.min() < 1.5 * front.velocity.min()
-    assert float(shipped.attrs["flow_height_m"]) > 2.0  # the full depth, not the 0.8 m column
+    if target == "front":
+        assert v.max() > 0.8 * prof.velocity.max()
+        assert v.min() < 1.5 * prof.velocity.min()
+    else:
+        # a plug: every height moves within 1 m/s of the profile's 2 m/s (the spread is 0.7)
+        dense = ds["height"].values <= prof.dense_height_m
+        vd = ds["velocity"].values[dense]
+        vd = vd[np.isfinite(vd)]
+        assert np.all(np.abs(vd - prof.velocity.mean()) < 1.0), vd
+        assert vd.max() - vd.min() < 0.5  # shear-less
+    assert float(ds.attrs["flow_height_m"]) > 2.0  # the full depth, not the 0.8 m column
+
+
+def test_the_tail_start_is_scenario_7():
+    from snowjax.scenarios import get_scenario
+
+    sc, spec = get_scenario(7), quick_start_spec("tail")
+    assert (spec.eta_a, spec.eta_f, spec.ground_friction) == (sc.eta_a, sc.eta_f,
+                                                               sc.ground_friction)
+    assert spec.start == sc.start
+
+
+def test_bad_targets_and_seeds_are_refused(tmp_path):
+    from inversion.quick_start import make_quick_start
+    from snowjax.cli import fit_settings
+
+    for call in (lambda: quick_start_spec("middle"), lambda: quick_initial("middle"),
+                 lambda: fit_settings(quick=True, target="middle")):
+        with pytest.raises(ValueError, match="target must be one of \\['front', 'tail'\\]"):
+            call()
+    with pytest.raises(ValueError, match="shipped states are packing 0's"):
+        make_quick_start(QUICK_STARTS["tail"], target="tail", seed=1)
