@@ -40,6 +40,12 @@ def check_target(target: str) -> str:
     return target
 
 
+def target_for(profile: str) -> str:
+    """The shipped state a profile's quick fit starts from by default: ``"tail"`` for the
+    default ``tail`` profile, ``"front"`` for every other (``snowjax fit --quick-from``)."""
+    return "tail" if profile == "tail" else "front"
+
+
 def quick_start_spec(target: str = "front", seed: int = 0):
     """The :class:`snowjax.spec.RunSpec` whose final state is ``QUICK_STARTS[target]``.
 

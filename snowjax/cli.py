@@ -542,7 +542,9 @@ def fit(
                   "packing 0's; make packing "
                   f"{seed}'s with `python -m inversion.quick_start --target TARGET --seed "
                   f"{seed} --out FILE` and pass --warm-from FILE")
-        target = quick_from or ("tail" if profile == "tail" else "front")
+        from inversion.quick_start import target_for
+
+        target = quick_from or target_for(profile)
         base, spec = fit_settings(quick, target)
         base = dataclasses.replace(base, seed=seed)
         changes = {"height_mode": height_mode, "gradient": gradient,

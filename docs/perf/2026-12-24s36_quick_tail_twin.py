@@ -24,16 +24,14 @@ a = ap.parse_args()
 eta_a, eta_f, mu_g = (float(v) for v in a.truth.split(","))
 a.out_dir.mkdir(parents=True, exist_ok=True)
 
-from inversion.quick_start import quick_start_spec  # noqa: E402
-from snowjax.io import add_final_state, read_result, warm_start_from_dataset  # noqa: E402
-from snowjax.rollout import Record  # noqa: E402
+from inversion.quick_start import make_quick_start, quick_start_spec  # noqa: E402
+from snowjax.io import read_result, warm_start_from_dataset  # noqa: E402
 from snowjax.run import Done, run_to_file  # noqa: E402
 
 plug_spec = quick_start_spec("tail", a.seed)  # `python -m inversion.quick_start --seed N`
 plug = a.out_dir / f"plug_seed{a.seed}.nc"
 try:
-    run_to_file(plug_spec, plug, progress=False, record=Record(state=True),
-                finish=lambda res, ds: add_final_state(ds, res.final_state, res.final_mobile))
+    make_quick_start(plug, progress=False, target="tail", seed=a.seed)
 except Done:
     pass
 ws = warm_start_from_dataset(read_result(plug, attrs=()), str(plug))
