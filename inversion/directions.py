@@ -6,7 +6,8 @@ stores, with w_k > 0. Its value is v_k . u*, and its std is the largest of:
 
 - the data's, 1 / sqrt(w_k);
 - that plus the regression's placement of the minimum, v_k^T C v_k (``placement_covariance``,
-  where the fitted bowl has one);
+  where the fitted bowl has one), and the packings' move of the best point, v_k^T P v_k
+  (``packing_covariance``, :mod:`inversion.packings`);
 - the spread of the starts' last iterates along v_k, over the starts the data do not reject
   (``spread_start``; the per-parameter ``*_std`` takes the start spread the same way).
 
@@ -74,6 +75,8 @@ def constrained_directions(ds) -> list[Direction]:
     u_best = to_unconstrained(theta, mu_bounds)
     cov = (np.asarray(ds["placement_covariance"].values, float)
            if "placement_covariance" in ds else None)
+    packing = (np.asarray(ds["packing_covariance"].values, float)
+               if "packing_covariance" in ds else np.zeros((3, 3)))
     n = int(ds.attrs.get("completed_iterations", 0))
     last = np.asarray(ds["u"].values[n - 1], float) if n > 0 and "u" in ds else None
     if last is not None and "spread_start" in ds:  # the starts the data do not reject
@@ -87,6 +90,7 @@ def constrained_directions(ds) -> list[Direction]:
         var = 1.0 / w[k]
         if cov is not None and np.all(np.isfinite(cov)):
             var += float(c @ cov @ c)
+        var += float(c @ packing @ c)
         std = math.sqrt(var)
         if last is not None and last.shape[0] > 1:
             std = max(std, float(np.std(last @ c, ddof=1)))
@@ -121,7 +125,8 @@ def slice_bounds(ds) -> list[Bound]:
     beyond the prior box's) and has a finite 2-sigma end on a side, as the likelihood-ratio
     bound c . u > lo and/or c . u < hi (none where the best point misses the data, or the file
     has no slices). An end past the side's farthest slice member is extrapolated, not
-    measured, and bounds nothing.
+    measured, and bounds nothing. The packing term's variance along the mode
+    (``packing_mode_variance``, v) moves each end e from u* to sqrt(e^2 + 4 v).
 
     Example::
 
@@ -139,6 +144,9 @@ def slice_bounds(ds) -> list[Bound]:
     if "slice_offset" in ds:  # an end no member reached is an extrapolation: no bound
         reach = side_reach(ds["slice_mode"].values, ds["slice_offset"].values, ends.shape[0])
         ends[np.isfinite(ends) & (ends > reach * (1 + 1e-9))] = math.inf
+    if "packing_mode_variance" in ds:  # the packings' spread along the mode, in quadrature
+        pv = np.nan_to_num(np.asarray(ds["packing_mode_variance"].values, float))
+        ends = np.sqrt(ends ** 2 + 4.0 * pv[:, None])
     out = []
     for k in range(w.size):
         if not np.isfinite(ends[k]).any() or (np.isfinite(w[k]) and w[k] > 0):

@@ -4,7 +4,8 @@ and their uncertainties, written into the fit's Dataset and its log.
 The steps, each derived in ``docs/INVERSION.md``: the best start's best iterate u*; a curvature
 batch around it and a quadratic fitted to it and to the optimiser's members nearby; the Fisher
 information K_eff/2 H; the slices that widen each claimed direction to the misfit's own width;
-the rule that a claim must beat the prior box; the per-parameter numbers and the posteriors
+the packing term that widens them by the best point's spread over other packings; the rule
+that a claim must beat the prior box; the per-parameter numbers and the posteriors
 with the box.
 
 Example::
@@ -26,6 +27,7 @@ from inversion.coordinates import jacobian_diag, to_physical
 from inversion.directions import constrained_directions, slice_bounds
 from inversion.estimators import quadratic_hessian
 from inversion.misfit import misfit_terms, simulated_profile
+from inversion.packings import packing_term
 from inversion.slices import (
     FAR_OFFSETS,
     open_sides,
@@ -198,14 +200,14 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
     w_claim = np.where(constrained, w_f, np.nan)
 
     def run(members, delta):
-        loss, _, _, err = evaluate(members)
+        loss, profiles, _, err = evaluate(members)
         if (bad := np.flatnonzero(np.asarray(err))).size:  # left out: NaN rise
             log(f"{bad.size} slice member(s) failed, left out of the slice: " + "; ".join(
                 f"offset {delta[m]:+.2g} u ({describe_error(int(err[m]))})" for m in bad))
-        return loss
+        return loss, profiles
 
     s_members, s_mode, s_delta = slice_members(u_best, v_u, w_claim, eta_bounds=spec.eta_bounds)
-    s_loss = run(s_members, s_delta)
+    s_loss, s_profiles = run(s_members, s_delta)
     s_rise = k_eff * (s_loss - s_loss[0])  # each batch's rise from its own u*
     far = open_sides(s_mode, s_delta, s_rise)  # measured further out, not extrapolated
     f_members, f_mode, f_delta = slice_members(
@@ -213,7 +215,8 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
         beyond=side_reach(s_mode, s_delta, w_claim.size))
     further = {(int(k), float(np.sign(d))) for k, d in zip(f_mode[1:], f_delta[1:], strict=True)}
     if further:  # a side the box stops at its first batch's reach gets no second one
-        f_loss = run(f_members, f_delta)
+        f_loss, f_profiles = run(f_members, f_delta)
+        s_profiles = list(s_profiles) + list(f_profiles)
         s_mode, s_delta = np.concatenate([s_mode, f_mode]), np.concatenate([s_delta, f_delta])
         s_loss = np.concatenate([s_loss, f_loss])
         s_rise = np.concatenate([s_rise, k_eff * (f_loss - f_loss[0])])
@@ -235,15 +238,18 @@ def _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log):
             "(docs/INVERSION.md, 'Direction slices')")
     sliced = {"unsliced": w_claim, "mode": s_mode, "delta": s_delta, "loss": s_loss,
               "rise": s_rise, "width": s_width, "ends": s_ends, "ends1": s_ends1,
-              "lowest": float(s_rise[low])}
+              "lowest": float(s_rise[low]), "profiles": list(s_profiles)}
     return np.where(constrained, w_sliced, w_f), sliced
 
 
-def _beat_the_box(w_f, v_f, constrained, spec, log):
-    """Eigenvalues with every claimed direction whose data std exceeds the prior box's std
-    along it set to 0 (unconstrained): such a claim says nothing the box does not."""
+def _beat_the_box(w_f, v_f, constrained, spec, log, extra_var=0.0):
+    """Eigenvalues with every claimed direction whose std (the data's, 1 / w, plus
+    ``extra_var`` [F], the packing term's along it) exceeds the prior box's std along it set
+    to 0 (unconstrained): such a claim says nothing the box does not."""
     prior_var = prior_variance(spec.mu_bounds, spec.eta_bounds)[np.flatnonzero(spec.mask)]
-    weak = constrained & (w_f * np.einsum("ik,i,ik->k", v_f, prior_var, v_f) <= 1.0)
+    with np.errstate(divide="ignore"):
+        var = np.where(w_f > 0, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf) + extra_var
+    weak = constrained & (var >= np.einsum("ik,i,ik->k", v_f, prior_var, v_f))
     if weak.any():
         log(f"{int(weak.sum())} direction(s) less constrained by the data than by the prior box:"
             " reported unconstrained")
@@ -285,7 +291,8 @@ def _slice_variables(sliced: dict, n_free: int) -> dict:
     }
 
 
-def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
+def finish(ds: xr.Dataset, ev, spec, states, log, initial=None,
+           packing_initial=None) -> xr.Dataset:
     """The fit's Dataset ``ds`` with its best values, uncertainties and fitted profile.
 
     Args:
@@ -296,6 +303,7 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
         chi2 was lowest (None: every batch starts from ``initial``).
       log: a function of one string.
       initial: the warm state every member starts from when ``states`` is None (None: cold).
+      packing_initial: {seed: WarmStart} of ``spec.packings`` (:func:`packing_term`).
     """
     n = int(ds.attrs["completed_iterations"])
     s_best, it_best, u_best = best_iterate(ds, spec.patience)
@@ -346,14 +354,22 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
     if spec.direction_slices and constrained.any():
         w_f, sliced = _slice(evaluate, u_best, v_f, w_f, constrained, k_eff, spec, log)
         constrained = claimed_modes(w_f, chi2)
-    w_f = _beat_the_box(w_f, v_f, constrained, spec, log)
+    c_modes, packed = np.zeros((fr.size, fr.size)), {}
+    if spec.packings and constrained.any():
+        along = (sliced["mode"], sliced["delta"], sliced["profiles"]) if sliced else None
+        c_modes, packed = packing_term(ev, spec, u_best, d[:, fr], profiles, v_f, constrained,
+                                       w_f, along, initial, packing_initial, log)
+    packing_var = np.diag(c_modes).copy()  # along each mode, kept for the slices' bounds
+    w_f = _beat_the_box(w_f, v_f, constrained, spec, log, packing_var)
     constrained = claimed_modes(w_f, chi2)
+    c_modes = c_modes * np.outer(constrained, constrained)  # over the claims that stand
+    packing_u = v_f @ c_modes @ v_f.T  # [F, F] in u
     matches = misfit_warning(chi2) is None
     with np.errstate(divide="ignore"):
         inv_w = np.where(constrained, 1.0 / np.where(w_f > 0, w_f, 1.0), np.inf)
     var_u = np.zeros(3)  # fixed parameters: no uncertainty from this fit
     fisher_var = np.einsum("ik,k,ik->i", v_f, inv_w, v_f)  # diag of V diag(1/w) V^T
-    var_u[fr] = fisher_var + np.diag(cov_loc)
+    var_u[fr] = fisher_var + np.diag(cov_loc) + np.diag(packing_u)
     v = np.zeros((3, 3))
     v[np.ix_(fr, np.arange(fr.size))] = v_f
     jac = jacobian_diag(u_best, lo_hi)
@@ -386,6 +402,28 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None) -> xr.Dataset:
             "long_name": "covariance in u of the fitted quadratic's minimum (the regression's "
                          "placement; inf where the bowl is not positive definite)"}),
     })
+    ds["packing_covariance"] = (("parameter", "parameter_"), _placement(packing_u, fr), {
+        "long_name": "the packing term in u over the claims that stand (inversion.packings; "
+                     "added to the claims' covariance; 0: not measured)"})
+    ds["packing_mode_variance"] = (("mode",), _pad(packing_var, fr.size, 3), {
+        "long_name": "the packing term's variance in u along each mode's eigenvector (twice "
+                     "the packings' spread of the best point, times packing_small_sample_"
+                     "factor; 0: not measured); it widens the slices' bounds too"})
+    if "factor" in packed:
+        ds.attrs["packing_small_sample_factor"] = packed["factor"]
+    ds.attrs["packing_term"] = packed.get("status", "not measured: no other packing "
+                                          "(FitSpec.packings)" if not spec.packings else
+                                          "not measured: nothing claimed")
+    if packed.get("seeds") is not None:
+        ds = ds.assign_coords(packing=("packing", packed["seeds"]))
+        ds["packing_loss"] = (("packing",), packed["loss"], {
+            "long_name": "chi2 at the best point on each packing (the fit's own first), each "
+                         "from its packing's start with the spin-up"})
+        ds["packing_error"] = (("packing",), packed["error"])
+        ds["packing_shift"] = (("packing", "mode"), _pad(packed["shift"].T, fr.size,
+                                                         (3, len(packed["seeds"]))).T, {
+            "long_name": "each packing's first-order move of the best point along each claimed "
+                         "mode's eigenvector in u (NaN: not claimed, or the packing failed)"})
     if sliced:
         ds = ds.assign(_slice_variables(sliced, fr.size))
         ds.attrs["slice_lowest_rise"] = sliced["lowest"]  # < 0: a member fits better than u*

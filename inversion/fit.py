@@ -39,6 +39,7 @@ from inversion.finish import (
     recent_mean,
 )
 from inversion.misfit import dense_layer, make_misfit, simulated_profile
+from inversion.packings import check_packings
 from inversion.profiles import VelocityProfile
 from inversion.uncertainty import (
     ETA_BOUNDS,
@@ -98,6 +99,8 @@ class FitSpec:
     scan: tuple = ()  # points scored first; the best len(starts) replace the starts' values
     # (scan.py; the file's attribute scan_starts holds the chosen ones)
     direction_slices: bool = True  # check each claimed direction's width (slices.py)
+    packings: tuple = ()  # seeds of other packings whose flows at u* widen the claims
+    # (packings.py; () : the claims hold for the fit's own packing only)
 
     def __post_init__(self):
         starts = tuple(tuple(float(v) for v in s) for s in self.starts)
@@ -160,6 +163,7 @@ class FitSpec:
         if not free or any(p not in PARAMETERS for p in free) or len(set(free)) != len(free):
             raise ValueError(f"fit: free must be distinct names among {PARAMETERS}, got "
                              f"{self.free!r}")
+        object.__setattr__(self, "packings", check_packings(self.packings))
         object.__setattr__(self, "free", tuple(p for p in PARAMETERS if p in free))
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "scan", scan)
@@ -384,7 +388,8 @@ def _load_opt_state(ds: xr.Dataset, template):
 
 def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, column=None,
         progress: bool = False, log: Callable[[str], None] | None = None,
-        initial=None, initial_source: str = "", redo_curvature: bool = False) -> xr.Dataset:
+        initial=None, initial_source: str = "", redo_curvature: bool = False,
+        packing_initial=None) -> xr.Dataset:
     """Fit (eta_a, eta_f, mu_g) of ``base`` (a :class:`snowjax.run.RunSpec`, smooth rule) to
     ``profile``. With ``out`` the Dataset is rewritten after each iteration and resumed from.
 
@@ -395,11 +400,21 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
 
     ``redo_curvature``: with a finished ``out``, run its curvature batch again (every member
     from ``initial``, or cold, with the full ``spinup``; the iterates are kept) and rewrite the
-    best values and uncertainties; a file still iterating is resumed as usual."""
+    best values and uncertainties, with ``spec.packings`` (which may differ from the file's: a
+    packing term added to a finished fit); a file still iterating is resumed as usual.
+
+    ``packing_initial``: {seed: WarmStart} of the packings in ``spec.packings`` (each that
+    starts like ``initial`` on its own packing; a seed left out starts cold), for the claims'
+    packing term (:mod:`inversion.packings`)."""
     from snowjax.io import read_result, same_spec, write_dataset
 
     if base.rule != "smooth":
         raise ValueError("fit: the gradient needs the smooth bond rule (RunSpec.rule='smooth')")
+    check_packings(spec.packings, base.seed)
+    unknown = sorted(set(packing_initial or {}) - set(spec.packings))
+    if unknown:
+        raise ValueError(f"fit: packing_initial has states of packings {unknown} that "
+                         f"spec.packings {spec.packings} does not hold")
     out = Path(out) if out is not None else None
     n_s, k_p = len(spec.starts), int(spec.pairs)
     lo_hi = spec.mu_bounds
@@ -410,7 +425,10 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     if out is not None and out.exists():
         ds = read_result(out, attrs=("snowjax_fit",))
         differ = []
-        if not spec.same_as(ds.attrs.get("snowjax_fit")):
+        stored_fit = ds.attrs.get("snowjax_fit")
+        if redo_curvature and stored_fit is not None:  # the packing term is the finish's own
+            stored_fit = json.dumps({**json.loads(stored_fit), "packings": list(spec.packings)})
+        if not spec.same_as(stored_fit):
             stored = json.loads(ds.attrs.get("snowjax_fit", "{}"))
             now = json.loads(spec.to_json())
             keys = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
@@ -438,12 +456,13 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
                             "deleting it, fits again)")
                     return ds
                 first, redoing = spec.max_iter, True  # straight to the curvature batch
+                ds.attrs["snowjax_fit"] = spec.to_json()  # its packings may be new
                 # keep what the iterations wrote (the variables of an empty fit file, the
                 # optax state); the rest is the curvature batch's, rewritten by finish
                 keep = set(_empty(spec, base, profile, 1).data_vars)
                 ds = ds.drop_vars([k for k in ds.data_vars if k not in keep and not
                                    k.startswith(("opt_state_", "scan_", "iteration_"))]
-                                  + [c for c in ("parameter_", "mode", "fit_height")
+                                  + [c for c in ("parameter_", "mode", "fit_height", "packing")
                                      if c in ds.coords])
                 ds.attrs["history"] += (
                     f"\n{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}: "
@@ -588,7 +607,7 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
             s_b, it_b, _ = best_iterate(ds, spec.patience)
             if best_iter[s_b] != it_b:  # u*'s flows ran before a resume: not kept
                 best_states = None
-        ds = finish(ds, ev, spec, best_states, log, initial)
+        ds = finish(ds, ev, spec, best_states, log, initial, packing_initial)
         if redoing:  # the first curvature batch stays counted in wall_time_s
             ds.attrs["curvature_redo_wall_time_s"] = _time.perf_counter() - wall0
             ds.attrs["curvature_redo_chunk_wall_time_s"] = ev.chunk_wall - chunk0

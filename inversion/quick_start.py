@@ -6,8 +6,10 @@ fit's smooth rule: for the front at the full-size front fit's (eta_a, eta_f, mu_
 (``data/fit_quick_start.nc``), for the tail at scenario 7's, the paper's plug
 (``data/fit_quick_tail_start.nc``). Remake them with::
 
-    python -m inversion.quick_start [--target front|tail] [--out FILE] [--overwrite]
-    python -m inversion.quick_start --target tail --seed 1 --out tail_seed1.nc  # another packing
+    python -m inversion.quick_start [--target front|tail] [--seed 0|1|2|3] [--overwrite]
+    python -m inversion.quick_start --target tail --seed 4 --out tail_seed4.nc  # another packing
+
+Packings 1-3 of each are shipped too (``*_seed1.nc`` ...): the quick fit's packing term.
 """
 
 from __future__ import annotations
@@ -25,11 +27,28 @@ QUICK_STARTS = {"front": DATA_DIR / "fit_quick_start.nc",
 """The shipped steady states by default profile (final particle state of
 :func:`quick_start_spec`)."""
 
+QUICK_PACKINGS = (1, 2, 3)
+"""The other packings shipped for each target (``data/fit_quick_start_seed1.nc``, ...,
+``data/fit_quick_tail_start_seed3.nc``): the same runs on packing seeds 1-3, the starts of the
+quick fit's packing term (:mod:`inversion.packings`)."""
+
 QUICK_START_PARAMETERS = {"front": (0.150, 2.86, 0.338), "tail": (10.0, 0.1, 0.35)}
 """(eta_a, eta_f, mu_g) of each steady state: the full-size front fit (docs/RESULTS.md) and
 scenario 7 (the paper's match of the tail; ``tests/test_quick_start.py`` checks the copy)."""
 
 _V_INI = {"front": 1.0, "tail": 10.0}  # m/s: scenario 1's and scenario 7's initial velocity
+
+
+def quick_start_path(target: str = "front", seed: int = 0) -> Path:
+    """The shipped file of ``target``'s steady state on packing ``seed`` (0 or one of
+    :data:`QUICK_PACKINGS`)."""
+    path = QUICK_STARTS[check_target(target)]
+    if seed == 0:
+        return path
+    if seed not in QUICK_PACKINGS:
+        raise ValueError(f"packing {seed}: the shipped quick starts are packings 0 and "
+                         f"{', '.join(map(str, QUICK_PACKINGS))}")
+    return path.with_name(f"{path.stem}_seed{seed}.nc")
 
 
 def check_target(target: str) -> str:
@@ -76,8 +95,8 @@ def make_quick_start(out: str | Path | None = None, overwrite: bool = False,
     """Run :func:`quick_start_spec` to steady state and write it, final state included.
 
     Args:
-      out: the result file; default ``QUICK_STARTS[target]`` (seed 0 only: another packing
-        must not replace a shipped state).
+      out: the result file; default the shipped one (:func:`quick_start_path`; seeds 0-3
+        only). A shipped file of another packing is refused.
       overwrite: run again over a finished file. progress: a progress line.
       target: ``"front"`` or ``"tail"``. seed: packing seed.
 
@@ -91,11 +110,16 @@ def make_quick_start(out: str | Path | None = None, overwrite: bool = False,
     from snowjax.rollout import Record
     from snowjax.run import run_to_file
 
-    shipped = QUICK_STARTS[check_target(target)]
-    out = shipped if out is None else Path(out)
-    if seed != 0 and out.resolve() in {p.resolve() for p in QUICK_STARTS.values()}:
-        raise ValueError(f"seed {seed}: give another output file than {out} (the shipped "
-                         "states are packing 0's)")
+    check_target(target)
+    if out is None and seed not in (0, *QUICK_PACKINGS):
+        raise ValueError(f"seed {seed}: give an output file (the shipped states are packings "
+                         f"0, {', '.join(map(str, QUICK_PACKINGS))})")
+    out = quick_start_path(target, seed) if out is None else Path(out)
+    shipped = {quick_start_path(t, n).resolve(): n for t in QUICK_STARTS
+               for n in (0, *QUICK_PACKINGS)}
+    if shipped.get(out.resolve(), seed) != seed:
+        raise ValueError(f"seed {seed}: give another output file than {out} (it holds "
+                         f"packing {shipped[out.resolve()]}'s shipped state)")
     _, ds = run_to_file(quick_start_spec(target, seed), out, progress=progress,
                         overwrite=overwrite, record=Record(state=True),
                         finish=lambda res, ds: add_final_state(ds, res.final_state,
@@ -103,11 +127,12 @@ def make_quick_start(out: str | Path | None = None, overwrite: bool = False,
     return ds
 
 
-def quick_initial(target: str = "front"):
+def quick_initial(target: str = "front", seed: int = 0):
     """A shipped steady state as a :class:`snowjax.engine.WarmStart` (the quick fit's start).
 
     Args:
-      target: ``"front"`` or ``"tail"``.
+      target: ``"front"`` or ``"tail"``. seed: its packing, 0 or one of
+        :data:`QUICK_PACKINGS`.
 
     Raises FileNotFoundError naming the command that makes it when the file is missing.
 
@@ -117,10 +142,12 @@ def quick_initial(target: str = "front"):
     """
     from snowjax.io import read_result, warm_start_from_dataset
 
-    path = QUICK_STARTS[check_target(target)]
+    path = quick_start_path(target, seed)
     if not path.is_file():
+        more = f" --seed {seed}" if seed else ""
         raise FileNotFoundError(f"{path} is missing; make it with "
-                                f"`python -m inversion.quick_start --target {target}` (minutes)")
+                                f"`python -m inversion.quick_start --target {target}{more}` "
+                                "(minutes)")
     return warm_start_from_dataset(read_result(path, attrs=()), str(path))
 
 
@@ -130,12 +157,12 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=None,
                     help="default: data/fit_quick_start.nc (front), "
                          "data/fit_quick_tail_start.nc (tail)")
-    ap.add_argument("--seed", type=int, default=0, help="packing seed (another than 0 needs "
-                    "--out)")
+    ap.add_argument("--seed", type=int, default=0, help="packing seed (default file: the "
+                    "shipped one for 0-3; others need --out)")
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
-    out = QUICK_STARTS[a.target] if a.out is None else a.out
     try:
+        out = quick_start_path(a.target, a.seed) if a.out is None else a.out
         ds = make_quick_start(out, overwrite=a.overwrite, target=a.target, seed=a.seed)
     except ValueError as e:
         ap.error(str(e))

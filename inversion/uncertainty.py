@@ -208,9 +208,11 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
                           eta_bounds=None) -> dict[str, np.ndarray]:
     """Finite per-parameter uncertainties for a fit whose full ``*_std`` may be infinite.
 
-    In u, the posterior std is sqrt of the diagonal of (V diag(max(w, 0)) V^T + Pi)^-1, with
-    F = V diag(w) V^T the Fisher eigen-decomposition that :func:`fit` stores and Pi the
-    inverse variances of the prior box (:func:`prior_variance`), at least the start spread
+    In u, the posterior std is sqrt of the diagonal of (V_c (diag(1 / w_c) + V_c^T P V_c)^-1
+    V_c^T + Pi)^-1, with F = V diag(w) V^T the Fisher eigen-decomposition that :func:`fit`
+    stores, V_c its claimed modes (w > 0), P the packing term (``packing_covariance``, 0 where
+    the file has none) and Pi the inverse variances of the prior box (:func:`prior_variance`),
+    at least the start spread
     (divided by the Jacobian); where ``u_*_std`` is finite, that. Returns, per parameter:
 
     - ``posterior_std``: the std of the parameter under N(u*, sigma_u^2), ln eta truncated to
@@ -247,8 +249,14 @@ def partial_uncertainties(ds: xr.Dataset, mu_bounds=None,
     jac = jacobian_diag(u_best, mu_bounds)
     free = np.abs(v).sum(1) > 0  # a fixed parameter has a zero row
     fr = np.flatnonzero(free)
-    precision = (v * np.maximum(w, 0.0)) @ v.T + np.diag(1.0 / prior_variance(mu_bounds,
-                                                                               eta_bounds))
+    claimed = w > 0
+    vc = v[:, claimed]
+    # the claims' covariance, diag(1 / w) plus the packing term along them, as a precision
+    packing = (np.asarray(ds["packing_covariance"].values, float)
+               if "packing_covariance" in ds else np.zeros((3, 3)))
+    cov_c = np.diag(1.0 / w[claimed]) + vc.T @ packing @ vc
+    precision = vc @ np.linalg.inv(cov_c) @ vc.T + np.diag(1.0 / prior_variance(mu_bounds,
+                                                                              eta_bounds))
     post_u = np.zeros(3)
     post_u[fr] = np.sqrt(np.diag(np.linalg.inv(precision[np.ix_(fr, fr)])))
     spread = np.array([float(ds[f"{name}_start_spread"]) if f"{name}_start_spread" in ds

@@ -84,9 +84,10 @@ def fit_notebook(which: str, paper: str) -> nbf.NotebookNode:
             f'base, spec = fit_settings(quick=True, target="{which}")  # quick=False: full size\n'
             "if TEST:\n"
             "    spec = dataclasses.replace(spec, max_iter=2, pairs=1, curvature_pairs=5,\n"
-            "                               spinup=0.5, relax=0.2, average=0.3)\n"
+            "                               spinup=0.5, relax=0.2, average=0.3, packings=(1,))\n"
             f'ds = fit(profile, base, spec, out="fit_{which}.nc", log=print,\n'
-            f'         initial=quick_initial("{which}"), initial_source="{QUICK_FILES[which]}")\n'
+            f'         initial=quick_initial("{which}"), initial_source="{QUICK_FILES[which]}",\n'
+            f'         packing_initial={{n: quick_initial("{which}", n) for n in spec.packings}})\n'
             'for k in ("eta_a", "eta_f", "mu_g"):\n'
             '    print(f"{k} = {float(ds[k]):.3g} +- {float(ds[k + \'_std\']):.2g}")'),
         nbf.v4.new_markdown_cell(

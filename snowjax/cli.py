@@ -426,30 +426,97 @@ def fit_settings(quick: bool, target: str = "front"):
         seconds to settle at new parameters; docs/INVERSION.md, "The quick tail"); only read
         when ``quick``.
 
+    The claims' packing term (``FitSpec.packings``) runs on packings 1-3 from their shipped
+    flows in quick mode (:func:`inversion.quick_start.quick_initial`), on 1-2 from their cold
+    starts at full size.
+
     Example::
 
         base, spec = fit_settings(quick=True, target="tail")
     """
     from inversion.fit import FitSpec
-    from inversion.quick_start import QUICK_COLUMN, QUICK_START_PARAMETERS, check_target
+    from inversion.quick_start import (
+        QUICK_COLUMN,
+        QUICK_PACKINGS,
+        QUICK_START_PARAMETERS,
+        check_target,
+    )
 
     from .setup import Start
     from .spec import RunSpec
 
     base = RunSpec(rule="smooth", width=0.05, start=Start(v_ini=1.0), name="fit")
-    if not quick:
+    if not quick:  # the packing term on two more packings, each from its cold start
         return base, FitSpec(warm_start=True, restart=True, spinup=60.0, relax=2.0,
-                             average=5.0, max_iter=15)
+                             average=5.0, max_iter=15, packings=(1, 2))
     base = dataclasses.replace(base, config=base.config.replace(**QUICK_COLUMN))
     if check_target(target) == "tail":  # scenario 7, and a second point in the plug band
         return base, FitSpec(warm_start=True, restart=True,
                              starts=(QUICK_START_PARAMETERS["tail"], (3.0, 0.05, 0.4)),
                              spinup=20.0, relax=6.0, average=8.0, max_iter=6, patience=3,
-                             curvature_pairs=4, smoothing=0.15, pairs=2, learning_rate=0.15)
+                             curvature_pairs=4, smoothing=0.15, pairs=2, learning_rate=0.15,
+                             packings=QUICK_PACKINGS)
     return base, FitSpec(warm_start=True, restart=True,
                          starts=((0.3, 1.5, 0.3), (0.1, 5.0, 0.4)),
                          spinup=1.0, relax=0.5, average=1.0, max_iter=4, patience=3,
-                         curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3)
+                         curvature_pairs=4, smoothing=0.3, pairs=2, learning_rate=0.3,
+                         packings=QUICK_PACKINGS)
+
+
+def _fit_packings(packings, packing_from, quick: bool, warm_from, target: str, seed: int,
+                  default=()):
+    """(seeds, {seed: WarmStart}) of ``snowjax fit --packings/--packing-from``: ``default``
+    (the protocol's, :func:`fit_settings`) unless given, none with ``--warm-from`` unless
+    given; exits with a message on a bad combination."""
+    from inversion.packings import check_packings
+    from inversion.quick_start import QUICK_PACKINGS, quick_initial, quick_start_path
+
+    from .io import read_result, warm_start_from_dataset
+
+    packing_from = list(packing_from or [])
+    if packings is None:
+        if packing_from:
+            _fail("--packing-from needs --packings (the seed of each file, in order)")
+        if warm_from is not None:
+            typer.echo(f"fit: the claims hold for packing {seed} only (--warm-from: give "
+                       "--packings and --packing-from for the packing term)")
+            return (), {}
+        seeds = tuple(n for n in default if n != seed)
+    elif packings.strip().lower() == "none":
+        if packing_from:
+            _fail("--packing-from needs --packings other than 'none'")
+        return (), {}
+    else:
+        values = _floats(packings, "packings")
+        if not all(v >= 0 and v == int(v) for v in values):
+            _fail(f"--packings must be packing seeds (integers >= 0) or 'none', got "
+                  f"{packings!r}")
+        seeds = check_packings(tuple(int(v) for v in values), seed)
+    if packing_from:
+        if len(packing_from) != len(seeds):
+            _fail(f"--packing-from: {len(packing_from)} file(s) for the {len(seeds)} packings "
+                  f"{seeds}: give one per packing, in order")
+        for path in packing_from:
+            if not Path(path).is_file():
+                _fail(f"--packing-from: no such file {path}")
+        states = {n: warm_start_from_dataset(read_result(p, attrs=()), str(p))
+                  for n, p in zip(seeds, packing_from, strict=True)}
+    elif quick and warm_from is None:
+        missing = [n for n in seeds if n not in QUICK_PACKINGS]
+        if missing:
+            _fail(f"--packings {missing}: the shipped quick starts are packings "
+                  f"{QUICK_PACKINGS}; give --packing-from for others")
+        states = {n: quick_initial(target, n) for n in seeds}
+        typer.echo(f"fit: packing term on packings {', '.join(map(str, seeds))}, from "
+                   + ", ".join(str(quick_start_path(target, n).name) for n in seeds))
+    elif warm_from is not None:
+        _fail("--packings with --warm-from needs --packing-from: each packing's start (a cold "
+              "start would not be the warm flow's)")
+    else:
+        states = {}
+        typer.echo(f"fit: packing term on packings {', '.join(map(str, seeds))}, each from "
+                   "its cold start")
+    return seeds, states
 
 
 @app.command()
@@ -516,6 +583,15 @@ def fit(
     scan_keep: int = typer.Option(None, "--scan-keep", help="how many of the scan's best "
                                   "points start the fit (default: the protocol's number of "
                                   "starts, 3 full, 2 quick)"),
+    packings: str = typer.Option(None, "--packings", help="other packing seeds 'N,M,...' "
+                                 "whose flows at the best point widen the claims (the packing "
+                                 "term, docs/INVERSION.md), or 'none'. Default: 1,2,3 with "
+                                 "--quick (the shipped starts), 1,2 at full size (cold "
+                                 "starts), none with --warm-from (give --packing-from)"),
+    packing_from: list[Path] = typer.Option(None, "--packing-from", help="with --packings: "
+                                            "the start of each of its packings, in order "
+                                            "(a result file's final state, as --warm-from); "
+                                            "repeat the option"),
     direction_slices: bool = typer.Option(True, "--direction-slices/--no-direction-slices",
                                           help="check each claimed direction's width on a "
                                           "slice of the misfit (docs/INVERSION.md)"),
@@ -600,13 +676,16 @@ def fit(
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
                        + again)
+        seeds, packing_initial = _fit_packings(packings, packing_from, quick, warm_from,
+                                               target, seed, spec.packings)
+        spec = dataclasses.replace(spec, packings=seeds)
         from .rollout import terminate_as_interrupt
 
         with terminate_as_interrupt():
             ds = run_fit(prof, base, spec, out=out, log=typer.echo, initial=initial,
                          progress=progress,
                          initial_source=source,
-                         redo_curvature=redo_curvature)
+                         redo_curvature=redo_curvature, packing_initial=packing_initial)
     except (ProfileError, ParameterError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:

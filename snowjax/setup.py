@@ -9,6 +9,7 @@ Start options (``Start``):
 
 from __future__ import annotations
 
+import math
 from importlib.metadata import version
 from typing import NamedTuple
 
@@ -74,6 +75,31 @@ def build_column(config: Config, seed: int = 0) -> Column:
     system = make_system(radii, mobile, config)
     return Column(system, pos, n_mobile, float(hit["achieved_volume_fraction"]),
                   float(hit["max_overlap"]), seed)
+
+
+def column_from_state(config: Config, ws, seed: int) -> Column:
+    """The column a warm state ``ws`` (:class:`snowjax.engine.WarmStart`, flowing disks first,
+    then the ground row) was run on, rebuilt from its disks instead of packing ``seed`` again;
+    its ``position`` is the state's. ValueError where the last disks are not ``config``'s
+    ground row.
+
+    Example::
+
+        col = column_from_state(base.config, quick_initial("tail", 1), seed=1)
+    """
+    n_ground = round(config.length / (2.0 * config.ground_radius))
+    radius = np.asarray(ws.radius).astype(jnp.dtype(config.dtype))
+    position = np.asarray(ws.position)
+    n_mobile = radius.shape[0] - n_ground
+    ground = slice(n_mobile, None)
+    if (n_mobile < 1 or not np.allclose(radius[ground], config.ground_radius)
+            or not np.allclose(position[ground, 1], 0.0)):
+        raise ValueError(f"the state's last {n_ground} disks are not the ground row of this "
+                         f"column (radius {config.ground_radius} m at y = 0): it was run on "
+                         "another configuration")
+    mobile = np.arange(radius.shape[0]) < n_mobile
+    return Column(make_system(radius, mobile, config), position, int(n_mobile), math.nan,
+                  math.nan, int(seed))
 
 
 def initial_velocity(position, mobile, start: Start, config: Config):

@@ -741,7 +741,7 @@ def test_a_quick_fit_starts_from_its_profiles_shipped_flow_with_its_protocol(
 
     import inversion.fit as fit_module
     from inversion.profiles import load_default, save_profile
-    from inversion.quick_start import QUICK_STARTS, quick_initial
+    from inversion.quick_start import QUICK_PACKINGS, QUICK_STARTS, quick_initial
     from snowjax.cli import app, fit_settings
 
     profile = tmp_path / "p.csv"
@@ -749,7 +749,8 @@ def test_a_quick_fit_starts_from_its_profiles_shipped_flow_with_its_protocol(
     seen = {}
 
     def capture(prof, base, spec, **kw):
-        seen.update(base=base, spec=spec, source=kw["initial_source"], initial=kw["initial"])
+        seen.update(base=base, spec=spec, source=kw["initial_source"], initial=kw["initial"],
+                    packing_initial=kw["packing_initial"])
         raise ValueError("captured")
 
     monkeypatch.setattr(fit_module, "fit", capture)
@@ -758,7 +759,15 @@ def test_a_quick_fit_starts_from_its_profiles_shipped_flow_with_its_protocol(
                                    "--cpu-devices", "0"])
     assert res.exit_code == 2 and "captured" in res.output, res.output
     base, spec = fit_settings(quick=True, target=target)
-    assert seen["spec"] == spec and seen["base"] == base
+    # the packing term: the shipped packings' flows of the same target, none with --warm-from
+    packings = () if source else QUICK_PACKINGS
+    assert spec.packings == QUICK_PACKINGS
+    assert seen["spec"] == dataclasses.replace(spec, packings=packings)
+    assert seen["base"] == base
+    assert sorted(seen["packing_initial"]) == list(packings)
+    for n in packings:
+        np.testing.assert_array_equal(seen["packing_initial"][n].position,
+                                      quick_initial(target, n).position)
     expected = (source.format(front=QUICK_STARTS["front"]) if source
                 else f"data/{QUICK_STARTS[target].name}")
     assert seen["source"] == expected
@@ -770,6 +779,15 @@ def test_a_quick_fit_starts_from_its_profiles_shipped_flow_with_its_protocol(
 @pytest.mark.parametrize("args, match", [
     (["--quick-from", "tail"], "--quick-from needs --quick"),
     (["--quick", "--seed", "1"], "--quick --seed 1 needs --warm-from"),
+    (["--quick", "--packings", "1.5"], "--packings must be packing seeds"),
+    (["--quick", "--packings", "4"], "the shipped quick starts are packings (1, 2, 3)"),
+    (["--quick", "--packings", "0,1"], "holds the fit's own packing seed 0"),
+    (["--quick", "--packing-from", "x.nc"], "--packing-from needs --packings"),
+    (["--quick", "--packings", "none", "--packing-from", "x.nc"], "other than 'none'"),
+    (["--quick", "--packings", "1,2", "--packing-from", "x.nc"], "1 file(s) for the 2"),
+    (["--quick", "--packings", "1", "--packing-from", "x.nc"], "no such file x.nc"),
+    (["--quick", "--warm-from", "data/fit_quick_tail_start_seed1.nc", "--seed", "1",
+      "--packings", "2"], "--packings with --warm-from needs --packing-from"),
 ])
 def test_quick_options_that_cannot_work_are_refused(args, match, tmp_path):
     from typer.testing import CliRunner

@@ -198,6 +198,11 @@ def test_slice_bounds_state_the_finite_ends_of_unconstrained_directions_in_words
     assert slice_bounds(ds) == []
     assert ds["slice_end"].values[0, 0] == 0.5  # the file's end itself is kept
     ds["slice_offset"] = ("slice_member", [0.0, -0.25, -1.0, 1.0, -0.4, 0.4])
+    # the packings' spread along the mode (variance 0.06 in u) widens the end in quadrature:
+    # sqrt(0.5^2 + 4 0.06) = 0.7
+    ds["packing_mode_variance"] = ("mode", [0.06, 0.0, 0.0])
+    assert slice_bounds(ds)[0].hi == pytest.approx(0.7)
+    ds = ds.drop_vars("packing_mode_variance")
     ds.attrs["misfit_matches_data"] = 0
     assert slice_bounds(ds) == []
 
@@ -218,7 +223,7 @@ def test_the_fit_logs_a_slice_member_that_beats_u_star_and_one_that_failed():
         loss = 0.5 + 0.5 * d * d
         err = np.zeros(len(members), int)
         err[-1] = 1  # the batch's last member failed
-        return np.where(err, np.nan, loss), None, None, err
+        return np.where(err, np.nan, loss), [None] * len(loss), None, err
 
     lines = []
     v = np.eye(3)
