@@ -169,11 +169,11 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     """
     import dataclasses
 
+    from snowjax.setup import column_from_state
+
     packing_initial = packing_initial or {}
     u = np.asarray(u, float)[None, :]
     losses, residuals, errors, sigma = [], [], [], None
-    from snowjax.setup import column_from_state
-
     for p in (None, *spec.packings):  # one packing's engine at a time (memory)
         ws = initial if p is None else packing_initial.get(int(p))
         if p is None:

@@ -463,6 +463,16 @@ def fit_settings(quick: bool, target: str = "front"):
                          packings=QUICK_PACKINGS)
 
 
+def _warm_state(path, option: str):
+    """The final particle state in the result file ``path`` (``option`` names it in the error
+    when the file is missing) as a :class:`snowjax.engine.WarmStart`."""
+    from .io import read_result, warm_start_from_dataset
+
+    if not Path(path).is_file():
+        _fail(f"{option}: no such file {path}")
+    return warm_start_from_dataset(read_result(path, attrs=()), str(path))
+
+
 def _fit_packings(packings, packing_from, quick: bool, warm_from, target: str, seed: int,
                   default=()):
     """(seeds, {seed: WarmStart}) of ``snowjax fit --packings/--packing-from``: ``default``
@@ -470,8 +480,6 @@ def _fit_packings(packings, packing_from, quick: bool, warm_from, target: str, s
     given; exits with a message on a bad combination."""
     from inversion.packings import check_packings
     from inversion.quick_start import QUICK_PACKINGS, quick_initial, quick_start_path
-
-    from .io import read_result, warm_start_from_dataset
 
     packing_from = list(packing_from or [])
     if packings is None:
@@ -496,10 +504,7 @@ def _fit_packings(packings, packing_from, quick: bool, warm_from, target: str, s
         if len(packing_from) != len(seeds):
             _fail(f"--packing-from: {len(packing_from)} file(s) for the {len(seeds)} packings "
                   f"{seeds}: give one per packing, in order")
-        for path in packing_from:
-            if not Path(path).is_file():
-                _fail(f"--packing-from: no such file {path}")
-        states = {n: warm_start_from_dataset(read_result(p, attrs=()), str(p))
+        states = {n: _warm_state(p, "--packing-from")
                   for n, p in zip(seeds, packing_from, strict=True)}
     elif quick and warm_from is None:
         missing = [n for n in seeds if n not in QUICK_PACKINGS]
@@ -667,11 +672,7 @@ def fit(
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
                        + again)
         if warm_from is not None:
-            from .io import read_result, warm_start_from_dataset
-
-            if not Path(warm_from).is_file():
-                _fail(f"--warm-from: no such file {warm_from}")
-            initial = warm_start_from_dataset(read_result(warm_from, attrs=()), str(warm_from))
+            initial = _warm_state(warm_from, "--warm-from")
             source = str(warm_from)
             typer.echo(f"fit: every member starts from the final state of {warm_from} "
                        f"(t = {initial.time:g} s), then {spec.spinup:g} s of spin-up"
