@@ -204,16 +204,17 @@ def fit_protocol(spec: FitSpec, transient: float):
 
 
 class Evaluator:
-    """Misfit of batches of members [B, 3] (in u) on one packing, warm-started slot by slot."""
+    """Misfit of batches of members [B, 3] (in u) on one packing, warm-started slot by slot;
+    ``devices``: the JAX devices its batches are split over (default: all local devices)."""
 
-    def __init__(self, profile: VelocityProfile, base, spec: FitSpec, column=None):
+    def __init__(self, profile: VelocityProfile, base, spec: FitSpec, column=None, devices=None):
         from snowjax.engine import BatchEngine
         from snowjax.setup import build_column
 
         self.spec, self.base = spec, base
         if column is None:
             column = build_column(base.config, base.seed)
-        self.engine = BatchEngine(column, base)
+        self.engine = BatchEngine(column, base, devices=devices)
         self.config = base.config
         self.profile = profile
         self.misfit = make_misfit(profile, height_mode=spec.height_mode,

@@ -155,7 +155,8 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     """(losses [P], residuals [P, K] m/s, sigma [K] m/s, error codes [P]) at one point ``u``
     [3] on the fit's own packing and on each of ``spec.packings``, each member started like the
     fit's iterations: from its packing's warm state with ``spec.spinup`` s of spin-up (cold
-    where it has none).
+    where it has none). Each packing is a batch of one on one device, the fit's first (split
+    over two devices it would step a padding member too; docs/perf, session 38).
 
     Args:
       ev: the fit's :class:`inversion.fit.Evaluator` (its packing is ``ev.base.seed``).
@@ -173,15 +174,16 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
 
     packing_initial = packing_initial or {}
     u = np.asarray(u, float)[None, :]
+    device = ev.engine.devices[:1]
     losses, residuals, errors, sigma = [], [], [], None
     for p in (None, *spec.packings):  # one packing's engine at a time (memory)
         ws = initial if p is None else packing_initial.get(int(p))
         if p is None:
-            e = ev
+            base, column = ev.base, ev.engine.column
         else:  # a warm state holds its column's disks: no packing to make
+            base = dataclasses.replace(ev.base, seed=int(p))
             column = None if ws is None else column_from_state(ev.base.config, ws, int(p))
-            e = type(ev)(ev.profile, dataclasses.replace(ev.base, seed=int(p)), spec,
-                         column=column)
+        e = type(ev)(ev.profile, base, spec, column=column, devices=device)
         loss, profiles, _, err = e(u, None if ws is None else e.warm_states(ws, 1), spec.spinup)
         r, s = profile_residuals(profiles[0], e, spec)
         sigma = s if p is None else sigma
