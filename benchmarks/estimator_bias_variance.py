@@ -60,12 +60,11 @@ def main(argv=None):
 
     from inversion.ad_gradient import WindowedTangents
     from inversion.fit import Evaluator, antithetic_gradient, to_unconstrained
-    from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.profiles import load_target
     from inversion.quick_start import quick_initial
     from snowjax.cli import fit_settings
 
-    profile = (load_default(a.profile) if a.profile in DEFAULT_PROFILES
-               else load_profile(a.profile))
+    profile = load_target(a.profile)
     base, spec = fit_settings(quick=True)
     s, h = spec.smoothing, float(a.fd_step)
     u0 = to_unconstrained(np.array([[float(x) for x in a.at.split(",")]]), spec.mu_bounds)[0]

@@ -30,13 +30,13 @@ def main(argv=None):
     from inversion.directions import constrained_directions
     from inversion.fit import PARAMETERS, partial_uncertainties, to_unconstrained
     from inversion.misfit import SimulatedProfile, misfit_terms
-    from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.profiles import load_target
     from inversion.uncertainty import effective_points
     from snowjax.io import read_dataset
 
     ds = read_dataset(a.fit)
     spec = json.loads(ds.attrs["snowjax_fit"])
-    prof = load_default(a.target) if a.target in DEFAULT_PROFILES else load_profile(a.target)
+    prof = load_target(a.target)
     sim = SimulatedProfile(*(jnp.asarray(ds[v].values) for v in (
         "fit_height", "fit_velocity", "fit_velocity_std", "fit_flow_height")))
     t = misfit_terms(sim, prof, height_mode=spec["height_mode"], floor_m_s=spec["floor_m_s"])

@@ -96,11 +96,11 @@ def main(argv=None):
 
     from inversion.coordinates import to_physical, to_unconstrained
     from inversion.fit import Evaluator
-    from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.profiles import load_target
     from inversion.quick_start import QUICK_START_PARAMETERS, quick_initial, target_for
     from snowjax.plot import plot_identifiability
 
-    prof = load_default(a.profile) if a.profile in DEFAULT_PROFILES else load_profile(a.profile)
+    prof = load_target(a.profile)
     target = target_for(a.profile)
     base, spec = fit_settings(a.quick, target)
     for name in ("spinup", "average"):

@@ -81,7 +81,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from inversion.misfit import SimulatedProfile, misfit_terms
-    from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.profiles import load_target
     from inversion.uncertainty import ar1_points, effective_points
     from snowjax.io import read_dataset
 
@@ -90,7 +90,7 @@ def main(argv=None):
     for fit, target in zip(a.pairs[::2], a.pairs[1::2], strict=True):
         ds = read_dataset(fit)
         spec = json.loads(ds.attrs["snowjax_fit"])
-        prof = load_default(target) if target in DEFAULT_PROFILES else load_profile(target)
+        prof = load_target(target)
         sim = SimulatedProfile(*(jnp.asarray(ds[v].values) for v in (
             "fit_height", "fit_velocity", "fit_velocity_std", "fit_flow_height")))
         t = misfit_terms(sim, prof, height_mode=spec["height_mode"], floor_m_s=spec["floor_m_s"])

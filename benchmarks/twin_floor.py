@@ -50,7 +50,7 @@ def main(argv=None):
 
     from inversion.fit import POOR_CHI2, Evaluator, to_unconstrained
     from inversion.misfit import simulated_profile
-    from inversion.profiles import DEFAULT_PROFILES, load_default, load_profile
+    from inversion.profiles import load_target
     from snowjax.cli import fit_settings
     from snowjax.io import read_result, warm_start_from_dataset
 
@@ -67,8 +67,7 @@ def main(argv=None):
     spec = dataclasses.replace(spec, **{k: v for k, v in (("relax", a.relax),
                                                           ("average", a.average))
                                         if v is not None})
-    profile = (load_default(a.target) if a.target in DEFAULT_PROFILES
-               else load_profile(a.target))
+    profile = load_target(a.target)
     ev = Evaluator(profile, base, spec)
     u = to_unconstrained(np.array(points), spec.mu_bounds)
     states = ev.warm_states(warm_start_from_dataset(read_result(a.warm_from, attrs=()),

@@ -38,6 +38,7 @@ __all__ = [
     "CSV_COLUMNS",
     "DATA_DIR",
     "DEFAULT_PROFILES",
+    "load_target",
     "REQUIRED_METADATA",
     "SCHEMA",
     "ProfileError",
@@ -155,6 +156,22 @@ def load_default(which: str) -> VelocityProfile:
             f"unknown default profile {which!r}; allowed: {', '.join(DEFAULT_PROFILES)}"
         )
     return load_profile(DEFAULT_PROFILES[which])
+
+
+def load_target(target: str | Path) -> VelocityProfile:
+    """The profile ``target`` names: a default's name (:data:`DEFAULT_PROFILES`, e.g.
+    ``"front"``), else the path of a profile file (:func:`load_profile`).
+
+    Example::
+
+        load_target("tail"); load_target("data/my_profile.csv")
+    """
+    if isinstance(target, str) and target in DEFAULT_PROFILES:
+        return load_default(target)
+    if not Path(target).exists():
+        raise ProfileError(f"{target}: neither a default profile ({', '.join(DEFAULT_PROFILES)})"
+                           " nor an existing profile file (.csv or .nc)")
+    return load_profile(target)
 
 
 def save_profile(profile: VelocityProfile, path: str | Path) -> Path:

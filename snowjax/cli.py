@@ -607,13 +607,13 @@ def fit(
 
     host_devices(devices)
     from inversion.fit import fit as run_fit
-    from inversion.profiles import DEFAULT_PROFILES, ProfileError, load_default, load_profile
+    from inversion.profiles import ProfileError, load_target
 
     from .params import ParameterError
     from .plot import plot_fit
 
     try:
-        prof = load_default(profile) if profile in DEFAULT_PROFILES else load_profile(profile)
+        prof = load_target(profile)
         if quick_from is not None and not quick:
             _fail("--quick-from needs --quick")
         if quick_from not in (None, "front", "tail"):

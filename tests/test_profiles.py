@@ -16,6 +16,7 @@ from inversion.profiles import (
     VelocityProfile,
     load_default,
     load_profile,
+    load_target,
     main,
     save_profile,
     to_csv_text,
@@ -149,6 +150,15 @@ def test_unknown_extension(profile, tmp_path):
         load_profile(_write(tmp_path, META + HEADER + "\n" + _ROWS_OK, "p.txt"))
     with pytest.raises(ProfileError, match="unknown extension"):
         save_profile(profile, tmp_path / "p.json")
+
+
+def test_a_target_is_a_default_profiles_name_or_a_files_path(profile, tmp_path):
+    assert to_csv_text(load_target("tail")) == to_csv_text(load_default("tail"))
+    path = save_profile(profile, tmp_path / "p.csv")
+    assert to_csv_text(load_target(str(path))) == to_csv_text(load_profile(path))
+    with pytest.raises(ProfileError, match=r"fornt: neither a default profile \(front, tail\) "
+                                           r"nor an existing profile file"):
+        load_target("fornt")
 
 
 def test_netcdf_missing_variable(profile, tmp_path):
