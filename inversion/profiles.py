@@ -38,7 +38,6 @@ __all__ = [
     "CSV_COLUMNS",
     "DATA_DIR",
     "DEFAULT_PROFILES",
-    "load_target",
     "REQUIRED_METADATA",
     "SCHEMA",
     "ProfileError",
@@ -47,6 +46,7 @@ __all__ = [
     "from_simulation",
     "load_default",
     "load_profile",
+    "load_target",
     "save_profile",
     "to_csv_text",
 ]
