@@ -9,10 +9,13 @@ flows, three ways, twice each (the first pass compiles or loads the programs):
 - "one device": each packing a batch of one on device 0, one after another (session 38's
   ``inversion.packings.packing_profiles``).
 
-A batch of the fit's 8 members runs both ways too (``--batch``): 2 devices against 1.
+After a first pass that loads the programs, ``--rounds`` rounds (default 3) run the three
+ways interleaved, each round in another order, and the medians are printed: this machine's
+speed drifts over minutes. A batch of the fit's 8 members runs both ways too (``--batch``):
+2 devices against 1.
 
-Usage: python docs/perf/2026-12-25s38_packing_devices.py SPINUP AVERAGE [--batch]
-(the numbers in 2026-12-25s38_packing_devices.log: 5 2, and 3 1 --batch).
+Usage: python docs/perf/2026-12-25s38_packing_devices.py SPINUP AVERAGE [--rounds N] [--batch]
+(the numbers in 2026-12-25s38_packing_devices.log: 3 1 --rounds 3, and 3 1 --batch).
 """
 
 import dataclasses
@@ -84,10 +87,17 @@ if "--batch" in sys.argv:
             loss = ev(us, ev.warm_states(starts[0], 8), spec.spinup)[0]
             print(f"batch of 8, {name}, pass {rep}: {time.perf_counter() - t:.1f} s",
                   np.round(loss, 3), flush=True)
-else:
-    for name, f in (("padded", padded), ("threads", threads), ("one device", one_device)):
-        for rep in range(2):
+else:  # a first pass loads the programs; then ROUNDS rounds, the three ways interleaved
+    ways = (("padded", padded), ("threads", threads), ("one device", one_device))
+    for _, f in ways:
+        f()
+    rounds = int(sys.argv[sys.argv.index("--rounds") + 1]) if "--rounds" in sys.argv else 3
+    walls = {name: [] for name, _ in ways}
+    for r in range(rounds):
+        for name, f in ways[r % 3:] + ways[:r % 3]:
             t = time.perf_counter()
             loss = f()
-            print(f"{name}, pass {rep}: {time.perf_counter() - t:.1f} s, chi2 by packing",
+            walls[name].append(time.perf_counter() - t)
+            print(f"round {r}, {name}: {walls[name][-1]:.1f} s, chi2 by packing",
                   np.round(loss, 4), flush=True)
+    print("median wall: " + ", ".join(f"{k} {np.median(v):.1f} s" for k, v in walls.items()))
