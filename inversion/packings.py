@@ -156,7 +156,7 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     [3] on the fit's own packing and on each of ``spec.packings``, each member started like the
     fit's iterations: from its packing's warm state with ``spec.spinup`` s of spin-up (cold
     where it has none). Each packing is a batch of one on one device, the fit's first (split
-    over two devices it would step a padding member too; docs/perf, session 38).
+    over two devices it would step a padding member too; docs/PERFORMANCE.md, session 38).
 
     Args:
       ev: the fit's :class:`inversion.fit.Evaluator` (its packing is ``ev.base.seed``).
