@@ -222,16 +222,23 @@ def _candidates(b: TableBuilder, position, cap: int):
     start = jnp.searchsorted(cid[order], jnp.arange(n_cells + 1, dtype=cid.dtype))
     count = start[1:] - start[:-1]
     r = b.n_rows
-    rx, ry = cx[:r], cy[:r]
-    cand = []
-    for dy in (-1, 0, 1):
-        y = ry + dy
-        inside = (y >= 0) & (y < b.n_cy)
-        for dx in sorted({d % b.n_cx for d in (-1, 0, 1)}):
-            c = jnp.clip(y, 0, b.n_cy - 1) * b.n_cx + (rx + dx) % b.n_cx
-            first, size = start[c], jnp.where(inside, count[c], 0)
-            for s in range(cap):
-                cand.append(jnp.where(s < size, order[jnp.minimum(first + s, n - 1)], n))
+    slot = jnp.arange(cap)[None, :, None]  # [1, cap, 1]
+
+    def listed(first, size, members, base):
+        """[D cap, R] the first ``size`` entries from ``first`` of ``members`` (N past them),
+        for D cells per row: one gather for all cells and slots."""
+        idx = jnp.minimum(first[:, None, :] + slot, members.shape[0] - 1)
+        out = jnp.where(slot < size[:, None, :], base + members[idx], n)
+        return out.reshape(out.shape[0] * cap, r)
+
+    # the 3 x 3 cells around each row's, y-major (a column of cells counted once if n_cx < 3)
+    dxs = sorted({d % b.n_cx for d in (-1, 0, 1)})
+    dy = np.repeat(np.array([-1, 0, 1]), len(dxs))[:, None]
+    dx = np.tile(np.array(dxs), 3)[:, None]
+    y = cy[None, :r] + dy
+    c = jnp.clip(y, 0, b.n_cy - 1) * b.n_cx + (cx[None, :r] + dx) % b.n_cx  # [D, R]
+    size = jnp.where((y >= 0) & (y < b.n_cy), count[c], 0)
+    cand = [listed(start[c], size, order, 0)]
     fullest = jnp.max(count)
     g = n - r
     if g:
@@ -240,13 +247,11 @@ def _candidates(b: TableBuilder, position, cap: int):
         g_start = jnp.searchsorted(gx[g_order], jnp.arange(b.n_gx + 1, dtype=gx.dtype))
         g_count = g_start[1:] - g_start[:-1]
         row_gx = jnp.floor(position[:r, 0] / b.ground_cell_x).astype(jnp.int32) % b.n_gx
-        for dx in sorted({d % b.n_gx for d in (-1, 0, 1)}):
-            c = (row_gx + dx) % b.n_gx
-            first, size = g_start[c], g_count[c]
-            for s in range(cap):
-                cand.append(jnp.where(s < size, r + g_order[jnp.minimum(first + s, g - 1)], n))
+        gdx = np.array(sorted({d % b.n_gx for d in (-1, 0, 1)}))[:, None]
+        c = (row_gx[None, :] + gdx) % b.n_gx  # [Dg, R]
+        cand.append(listed(g_start[c], g_count[c], g_order, r))
         fullest = jnp.maximum(fullest, jnp.max(g_count))
-    return jnp.stack(cand), fullest > cap, fullest
+    return jnp.concatenate(cand), fullest > cap, fullest
 
 
 def _classify(b: TableBuilder, position, cand, forced=None):
