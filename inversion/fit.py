@@ -47,7 +47,9 @@ from inversion.uncertainty import (
     location_covariance,
     partial_uncertainties,
 )
+from snowjax.engine import take
 from snowjax.plot import plot_fit
+from snowjax.setup import column_from_state
 
 __all__ = ["FitSpec", "Evaluator", "fit", "fit_protocol", "heal_states", "stalled_starts",
            "excluded_starts",
@@ -257,9 +259,7 @@ class Evaluator:
         return [Member(dataclasses.replace(self.base, eta_a=float(theta[k, 0]),
                                            eta_f=float(theta[k, 1]),
                                            ground_friction=float(theta[k, 2])),
-                       jax.tree_util.tree_map(lambda v, k=k: v[k], params),
-                       start=None if states is None
-                       else jax.tree_util.tree_map(lambda x, k=k: x[k], states))
+                       take(params, k), start=None if states is None else take(states, k))
                 for k in range(u.shape[0])]
 
     def __call__(self, u, states=None, transient: float = 1.0, progress=None):
@@ -473,6 +473,8 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
         ds.attrs["initial_state"] = initial_source
     if first and not redoing and log is not None:
         log(f"fit: resuming {out} after iteration {first}")
+    if column is None and initial is not None:  # its disks are the column: nothing to pack
+        column = column_from_state(base.config, initial, base.seed)
     ev = Evaluator(profile, base, spec, column=column)
     start_states = None if initial is None else ev.warm_states(initial, n_s * 2 * k_p)
     log = log or (lambda msg: None)
@@ -723,8 +725,7 @@ def shared_spinup(ev: Evaluator, u, run, per: int, states, log, it: int):
             f"{', '.join(str(s) for s in np.flatnonzero(run)[np.asarray(err) != 0])} failed; "
             f"every member spins up {spec.spinup:g} s on its own")
         return own()
-    return jax.tree_util.tree_map(lambda x: x[np.repeat(np.arange(first.size), per)],
-                                  centres), spec.relax
+    return take(centres, np.repeat(np.arange(first.size), per)), spec.relax
 
 
 def stalled_starts(loss, loss_std, patience: int, rel_tol: float, sigma: float) -> np.ndarray:
@@ -795,7 +796,7 @@ def _take(states, rows, size: int):
     """Batched States ``states`` ([size] members, or None) at the members ``rows``."""
     if states is None or rows.size == size:
         return states
-    return jax.tree_util.tree_map(lambda x: x[rows], states)
+    return take(states, rows)
 
 
 def _put(engine, states, rows, new, size: int):
@@ -806,16 +807,21 @@ def _put(engine, states, rows, new, size: int):
     if rows.size == size:
         return new
     if states is None:
-        return jax.tree_util.tree_map(lambda x: x[np.zeros(size, int)], new)
+        return take(new, np.zeros(size, int))
     a, b = jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(new)
     if jax.tree_util.tree_structure(states) == jax.tree_util.tree_structure(new) and all(
             x.shape[1:] == y.shape[1:] for x, y in zip(a, b, strict=True)):
-        return jax.tree_util.tree_map(lambda x, y: jnp.asarray(x).at[rows].set(y), states, new)
+        def put(x, y):
+            x = np.array(x)  # a host copy: written in place without a compiled scatter
+            x[rows] = np.asarray(y)
+            return x
+
+        return jax.tree_util.tree_map(put, states, new)
     at = {int(m): k for k, m in enumerate(rows)}
 
     def member(m):
         tree, k = (new, at[m]) if m in at else (states, m)
-        return jax.tree_util.tree_map(lambda x: x[k], tree)
+        return take(tree, k)
 
     return engine.adopt([member(m) for m in range(size)])
 
@@ -837,4 +843,4 @@ def heal_states(states, err, group: int):
         idx[m] = same[0] if same.size else ok[0]
     if np.array_equal(idx, np.arange(err.size)):
         return states
-    return jax.tree_util.tree_map(lambda x: x[idx], states)
+    return take(states, idx)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["PackedColumn", "pack_column"]
+__all__ = ["PackedColumn", "pack_column", "packing_radii"]
 
 
 class PackedColumn(NamedTuple):
@@ -339,6 +339,21 @@ def _retry(allocate, update, nbrs, call, r):
         reached = out[0]
         nbrs = update(allocate(reached, extra_capacity=16), r)
     raise RuntimeError(f"neighbour list still overflowing after {_MAX_REALLOCATIONS} tries")
+
+
+def packing_radii(n_particles: int | None = None, length: float = 3.2, height: float = 2.5,
+                  r_min: float = 0.032, r_max: float = 0.048, volume_fraction: float = 0.85,
+                  ground_radius: float = 0.04, seed: int = 0) -> np.ndarray:
+    """[n] m the flowing disks' radii that :func:`pack_column` with the same arguments packs,
+    in its order, without packing them (the seed's first draws).
+
+    Example::
+
+        packing_radii(length=0.8, height=0.6, seed=0).shape  # (79,)
+    """
+    s = _validate(n_particles, length, height, r_min, r_max, volume_fraction, ground_radius, seed)
+    return _draw_radii(np.random.default_rng(s.seed), s.n_particles,
+                       s.volume_fraction * s.length * s.height, s.r_min, s.r_max)
 
 
 def pack_column(

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import cache, packing
-from .packing import pack_column
+from .packing import pack_column, packing_radii
 from .params import Config, ParameterError
 from .space import strip
 from .state import State, System
@@ -43,6 +43,12 @@ class Column(NamedTuple):
     seed: int
 
 
+def _packing_args(config: Config, seed: int) -> tuple:
+    """The arguments of :func:`snowjax.packing.pack_column` for ``config``'s column."""
+    return (config.n_particles, config.length, config.height, config.r_min, config.r_max,
+            config.volume_fraction, config.ground_radius, seed)
+
+
 def build_column(config: Config, seed: int = 0) -> Column:
     """Pack the flowing disks (growth and relaxation) above a row of fixed ground disks.
 
@@ -53,8 +59,7 @@ def build_column(config: Config, seed: int = 0) -> Column:
 
         col = build_column(Config(), seed=1)  # col.position [N, 2] m, col.n_mobile
     """
-    args = (config.n_particles, config.length, config.height, config.r_min, config.r_max,
-            config.volume_fraction, config.ground_radius, seed)
+    args = _packing_args(config, seed)
     key = cache.entry_key("packing", {"args": args, "dtype": str(jnp.dtype(config.dtype)),
                                       "jax_md": version("jax-md")}, modules=(packing,))
     hit = cache.load(key)
@@ -81,7 +86,7 @@ def column_from_state(config: Config, ws, seed: int) -> Column:
     """The column a warm state ``ws`` (:class:`snowjax.engine.WarmStart`, flowing disks first,
     then the ground row) was run on, rebuilt from its disks instead of packing ``seed`` again;
     its ``position`` is the state's. ValueError where the last disks are not ``config``'s
-    ground row.
+    ground row, or the flowing ones not the radii that packing ``seed`` draws.
 
     Example::
 
@@ -97,6 +102,11 @@ def column_from_state(config: Config, ws, seed: int) -> Column:
         raise ValueError(f"the state's last {n_ground} disks are not the ground row of this "
                          f"column (radius {config.ground_radius} m at y = 0): it was run on "
                          "another configuration")
+    drawn = packing_radii(*_packing_args(config, seed))
+    if drawn.shape != (n_mobile,) or not np.allclose(radius[:n_mobile], drawn):
+        raise ValueError(f"the state's {n_mobile} flowing disks are not packing seed {seed} of "
+                         f"this column ({drawn.shape[0]} disks): it was run on another packing "
+                         "or configuration")
     mobile = np.arange(radius.shape[0]) < n_mobile
     return Column(make_system(radius, mobile, config), position, int(n_mobile), math.nan,
                   math.nan, int(seed))

@@ -1347,6 +1347,7 @@ def test_a_restarted_fit_spins_up_every_iteration_from_the_initial_state(monkeyp
     from snowjax.cli import small_fit_settings
 
     monkeypatch.setattr(fit_module, "Evaluator", _BowlEvaluator)
+    monkeypatch.setattr(fit_module, "column_from_state", lambda config, ws, seed: None)
     base, spec = small_fit_settings()
     spec = dataclasses.replace(spec, starts=((0.1, 1.0, 0.3), (0.2, 2.0, 0.4)), max_iter=3,
                                pairs=2, direction_slices=False, warm_start=True, spinup=3.0,

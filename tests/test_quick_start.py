@@ -59,6 +59,9 @@ def test_the_shipped_state_is_the_quick_fits_column(shipped):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="not the ground row of this column"):
         column_from_state(base.config.replace(ground_radius=0.048), ws, seed)
+    # a state of another packing is not this seed's: its radii are not the seed's draws
+    with pytest.raises(ValueError, match=f"not packing seed {seed + 7} of this column"):
+        column_from_state(base.config, ws, seed + 7)
 
 
 def test_the_shipped_flow_is_in_its_profiles_speed_range(shipped):
