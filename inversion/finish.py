@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
 import numpy as np
 import xarray as xr
 
@@ -45,6 +44,7 @@ from inversion.uncertainty import (
     physical_std,
     prior_variance,
 )
+from snowjax.engine import take
 from snowjax.state import describe_error
 
 __all__ = ["finish", "POOR_CHI2", "misfit_warning", "claimed_modes", "curvature_donor",
@@ -325,7 +325,7 @@ def finish(ds: xr.Dataset, ev, spec, states, log, initial=None,
 
     def evaluate(m):
         if donor is not None:
-            st = jax.tree_util.tree_map(lambda x: x[np.full(m.shape[0], donor)], states)
+            st = take(states, np.full(m.shape[0], donor))
             return ev(m, st, spec.relax)
         st = None if initial is None else ev.warm_states(initial, m.shape[0])
         return ev(m, st, spec.spinup)

@@ -34,7 +34,7 @@ from .step import kinetic_energy, needs_rebuild, simulator
 from .table import bonded_rows, bonded_rows_of_pairs, remap_table_history
 
 __all__ = ["BatchEngine", "engine_for", "WarmStart", "member_params", "make_params",
-           "observe", "snapshot"]
+           "observe", "snapshot", "stack", "take"]
 
 
 class WarmStart(NamedTuple):
@@ -132,8 +132,19 @@ def snapshot(state, system, params, config, rule) -> cg.Snapshot:
 
 
 def stack(trees):
-    """Stack PyTrees along a new leading (batch) axis."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+    """Stack PyTrees of concrete arrays along a new leading (batch) axis.
+
+    Stacked on the host and put on the device once per leaf: an eager ``jnp.stack`` compiles
+    one small program per leaf shape and count, in every process (docs/PERFORMANCE.md).
+    """
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])),
+                                  *trees)
+
+
+def take(tree, index):
+    """``tree``'s leaves at ``index`` along their leading axis, as host arrays (no compiled
+    gather per leaf shape); ``index`` an int or an integer array."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
 
 
 def _select(flag, a, b):

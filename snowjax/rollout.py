@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .engine import BatchEngine, WarmStart, make_params, observe, stack
+from .engine import BatchEngine, WarmStart, make_params, observe, stack, take
 from .params import Params
 from .recording import ProfileSet, TimeProfiles, coarse_grain_frames
 from .spec import RunSpec
@@ -329,7 +329,7 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
         b = book.pop(k)
         mem = members[k]
         st = b.steady
-        host = jax.tree_util.tree_map(lambda x: np.asarray(x[m]), states)
+        host = take(states, m)
         if status is None:
             steady = protocol.fixed or (st is not None and st.steady)
             status = member_status(int(code), steady, float(host.time) + cfg.dt)
@@ -364,12 +364,12 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
             on_result(k, res)
 
     def snapshot_progress():
-        out = {}
+        out, host = {}, jax.tree_util.tree_map(np.asarray, states)  # one transfer
         for m, k in enumerate(slot_member):
             if k is not None:
-                b = dataclasses.replace(book[k], state=jax.tree_util.tree_map(
-                    lambda x, m=m: x[m], states), reallocations=book[k].reallocations
-                    + engine.reallocations)
+                b = dataclasses.replace(book[k], state=take(host, m),
+                                        reallocations=book[k].reallocations
+                                        + engine.reallocations)
                 out[k] = b.to_host()
         return out
 
