@@ -155,8 +155,9 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     """(losses [P], residuals [P, K] m/s, sigma [K] m/s, error codes [P]) at one point ``u``
     [3] on the fit's own packing and on each of ``spec.packings``, each member started like the
     fit's iterations: from its packing's warm state with ``spec.spinup`` s of spin-up (cold
-    where it has none). Each packing is a batch of one on one device, the fit's first (split
-    over two devices it would step a padding member too; docs/PERFORMANCE.md, session 38).
+    where it has none). Each packing is a batch of one on one device (split over two devices
+    it would step a padding member too); the fit's devices run theirs side by side, one thread
+    each (docs/PERFORMANCE.md, sessions 38-39).
 
     Args:
       ev: the fit's :class:`inversion.fit.Evaluator` (its packing is ``ev.base.seed``).
@@ -170,28 +171,34 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     """
     import dataclasses
 
+    from snowjax.rollout import in_threads
     from snowjax.setup import column_from_state
 
     packing_initial = packing_initial or {}
     u = np.asarray(u, float)[None, :]
-    device = ev.engine.devices[:1]
-    losses, residuals, errors, sigma = [], [], [], None
-    for p in (None, *spec.packings):  # one packing's engine at a time (memory)
+    seeds = (None, *spec.packings)
+
+    def one(p, device):
         ws = initial if p is None else packing_initial.get(int(p))
         if p is None:
             base, column = ev.base, ev.engine.column
         else:  # a warm state holds its column's disks: no packing to make
             base = dataclasses.replace(ev.base, seed=int(p))
             column = None if ws is None else column_from_state(ev.base.config, ws, int(p))
-        e = type(ev)(ev.profile, base, spec, column=column, devices=device)
+        e = type(ev)(ev.profile, base, spec, column=column, devices=[device])
         loss, profiles, _, err = e(u, None if ws is None else e.warm_states(ws, 1), spec.spinup)
         r, s = profile_residuals(profiles[0], e, spec)
-        sigma = s if p is None else sigma
-        losses.append(float(loss[0]))
-        residuals.append(r)
-        errors.append(int(err[0]))
-        del e
-    return np.array(losses), np.array(residuals), sigma, np.array(errors)
+        return float(loss[0]), r, s, int(err[0])
+
+    def lane(device, ps):  # one packing's engine at a time on each device (memory)
+        return [one(p, device) for p in ps]
+
+    devices = ev.engine.devices
+    lanes = in_threads(lane, [(d, seeds[k::len(devices)]) for k, d in enumerate(devices)
+                              if seeds[k::len(devices)]])
+    got = [lanes[k % len(devices)][k // len(devices)] for k in range(len(seeds))]
+    losses, residuals, sigmas, errors = zip(*got, strict=True)
+    return np.array(losses), np.array(residuals), sigmas[0], np.array(errors)
 
 
 def packing_term(ev, spec, u_best, offsets, profiles, v_f, claimed, w_f, slices=None,

@@ -40,7 +40,7 @@ from .steady import SteadyState, steady_state
 
 __all__ = ["Protocol", "Record", "Member", "RunResult", "Progress", "ChunkEvent", "rollout",
            "Runner", "SimulationError", "Observation", "observe", "steady_state", "SteadyState",
-           "terminate_as_interrupt"]
+           "terminate_as_interrupt", "in_threads"]
 
 
 class SimulationError(RuntimeError):
@@ -254,10 +254,12 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
         and on an interrupt.
 
     A KeyboardInterrupt (or SIGTERM under :func:`terminate_as_interrupt`) ends every live
-    member with status "interrupted" and returns; members not started stay None.
+    member with status "interrupted" and returns; members not started stay None. In a worker
+    thread of :func:`in_threads` the signal is seen between two chunks.
     """
     if not members:
         return []
+    main = threading.current_thread() is threading.main_thread()
     cfg = engine.config
     n_members = len(members)
     ndev = len(engine.devices)
@@ -380,14 +382,17 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
     consistent = True  # the bookkeeping matches ``states`` (false while it is updated)
     try:
         while any(k is not None for k in slot_member):
-            _Signals.critical, consistent = False, True
-            if _Signals.pending is not None:
-                _Signals.pending = None
+            consistent = True
+            if main:
+                _Signals.critical = False
+            if _Signals.pending is not None:  # a worker leaves it for in_threads' other threads
+                if main:
+                    _Signals.pending = None
                 raise KeyboardInterrupt("signal")
             busy = sum(k is not None for k in slot_member)
             t_chunk = _time.perf_counter()
             states, obs = engine.run_chunk(states, params, chunk)
-            _Signals.critical, consistent = True, False
+            _Signals.critical, consistent = main, False
             err, t_all = np.asarray(states.error), np.asarray(states.time, float)
             t_chunk = _time.perf_counter() - t_chunk
             if compile_wall is None:
@@ -460,29 +465,66 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                 checkpoint(snapshot_progress())
                 last_checkpoint = _time.perf_counter()
     except KeyboardInterrupt:
-        _Signals.critical = True
+        _Signals.critical = main
         if checkpoint is not None and consistent:
             checkpoint(snapshot_progress())
         for m, k in enumerate(slot_member):
             if k is not None:
                 finish(m, k, 0, status="interrupted")
     finally:
-        _Signals.critical = False
+        if main:
+            _Signals.critical = False
     return results
 
 
 class _Signals:
-    """Interrupts that arrive while a rollout updates its bookkeeping wait for the next chunk."""
+    """Interrupts that arrive while a rollout updates its bookkeeping, or while rollouts run in
+    :func:`in_threads`' workers, wait for the next chunk."""
 
     critical = False
+    workers = 0  # in_threads calls running
     pending: int | None = None
 
 
 def _on_signal(signum, frame):  # noqa: ARG001
-    if _Signals.critical:
+    if _Signals.critical or _Signals.workers:
         _Signals.pending = signum
         return
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def in_threads(fn: Callable, jobs: list[tuple]) -> list:
+    """``[fn(*job) for job in jobs]``, each job in its own thread (e.g. one per device), in
+    order. A KeyboardInterrupt (Ctrl-C, or SIGTERM under :func:`terminate_as_interrupt`) stops
+    every job's rollout at its next chunk; it is raised here once all threads have ended. A
+    job's exception is raised after the others end.
+
+    Example::
+
+        losses = in_threads(lambda d: run_on(d), [(d,) for d in jax.devices()])
+    """
+    if len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    _Signals.workers += 1
+    try:
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            futures = [pool.submit(fn, *job) for job in jobs]
+            while True:
+                try:
+                    wait(futures)
+                    break
+                except KeyboardInterrupt:  # no handler installed: tell the workers
+                    _Signals.pending = signal.SIGINT
+        interrupted = _Signals.pending is not None
+    finally:
+        _Signals.workers -= 1
+        if not _Signals.workers:
+            _Signals.pending = None
+    if interrupted:
+        raise KeyboardInterrupt("signal")
+    return [f.result() for f in futures]
 
 
 @contextlib.contextmanager

@@ -184,3 +184,32 @@ def test_an_interrupted_sweep_marks_its_live_members_and_resumes_them(tmp_path, 
     assert resumed == [True, True]  # both continue from the checkpoint, not from the start
     assert all(s == "not-steady" for s in again["status"].values.ravel())
     assert not checkpoint_path(out).exists()
+
+
+def test_a_signal_stops_every_threads_rollout_and_is_raised_once_they_end(whole):
+    """Under terminate_as_interrupt, a SIGTERM while two runs go on in in_threads' workers ends
+    each at its next chunk ("interrupted", before the whole run's end) and is raised as one
+    KeyboardInterrupt after both threads end; without a signal the results come in order."""
+    from snowjax.rollout import in_threads, terminate_as_interrupt
+    from snowjax.run import run
+
+    n_whole = whole[1]["kinetic_energy"].size
+    got = {}
+
+    def job(k, signal_at):
+        seen = []
+
+        def count(ev):
+            seen.append(ev.observation.time)
+            if len(seen) == signal_at:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+        got[k] = run(spec64(), progress=False, on_chunk=count)
+        return k, got[k].status
+
+    with terminate_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        in_threads(job, [(0, 2), (1, -1)])
+    assert sorted(got) == [0, 1]
+    for res in got.values():
+        assert res.status == "interrupted" and len(res.times) < n_whole
+    assert in_threads(lambda k: k * k, [(3,), (4,)]) == [9, 16]
