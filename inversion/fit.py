@@ -397,7 +397,9 @@ def fit(profile: VelocityProfile, base, spec: FitSpec = FitSpec(), out=None, col
     ``initial``: a :class:`snowjax.run.WarmStart` of the same column (e.g. the steady state of a
     paper scenario near the expected optimum) that every member starts from instead of the
     spec's cold start; the first iteration (and every cold iteration) still runs ``spinup``
-    seconds before averaging. ``initial_source`` names it in the result's attributes.
+    seconds before averaging. ``initial_source`` names it in the result's attributes. Without
+    a ``column`` its disks are the column (:func:`snowjax.setup.column_from_state`: ValueError
+    where they are not packing ``base.seed``); with neither, ``base.seed`` is packed.
 
     ``redo_curvature``: with a finished ``out``, run its curvature batch again (every member
     from ``initial``, or cold, with the full ``spinup``; the iterates are kept) and rewrite the
