@@ -171,32 +171,39 @@ def packing_profiles(ev, u, spec, initial=None, packing_initial=None):
     """
     import dataclasses
 
+    import jax
+
     from snowjax.rollout import in_threads
     from snowjax.setup import column_from_state
 
     packing_initial = packing_initial or {}
     u = np.asarray(u, float)[None, :]
     seeds = (None, *spec.packings)
-
-    def one(p, device):
+    # every packing's start, checked before any thread runs (a warm state holds its column's
+    # disks: no packing to make; a cold one is packed in its thread)
+    starts = {}
+    for p in seeds:
         ws = initial if p is None else packing_initial.get(int(p))
         if p is None:
-            base, column = ev.base, ev.engine.column
-        else:  # a warm state holds its column's disks: no packing to make
-            base = dataclasses.replace(ev.base, seed=int(p))
+            starts[p] = (ev.base, ev.engine.column, ws)
+        else:
             column = None if ws is None else column_from_state(ev.base.config, ws, int(p))
-        e = type(ev)(ev.profile, base, spec, column=column, devices=[device])
-        loss, profiles, _, err = e(u, None if ws is None else e.warm_states(ws, 1), spec.spinup)
+            starts[p] = (dataclasses.replace(ev.base, seed=int(p)), column, ws)
+
+    def one(p, device):  # one packing's engine at a time on each device (memory)
+        base, column, ws = starts[p]
+        with jax.default_device(device):  # an engine on one device commits nothing itself
+            e = type(ev)(ev.profile, base, spec, column=column, devices=[device])
+            loss, profiles, _, err = e(u, None if ws is None else e.warm_states(ws, 1),
+                                       spec.spinup)
         r, s = profile_residuals(profiles[0], e, spec)
         return float(loss[0]), r, s, int(err[0])
 
-    def lane(device, ps):  # one packing's engine at a time on each device (memory)
-        return [one(p, device) for p in ps]
-
     devices = ev.engine.devices
-    lanes = in_threads(lane, [(d, seeds[k::len(devices)]) for k, d in enumerate(devices)
-                              if seeds[k::len(devices)]])
-    got = [lanes[k % len(devices)][k // len(devices)] for k in range(len(seeds))]
+    n = len(devices)
+    lanes = in_threads(one, [[(p, d) for p in seeds[k::n]] for k, d in enumerate(devices)
+                             if seeds[k::n]])
+    got = [lanes[k % n][k // n] for k in range(len(seeds))]
     losses, residuals, sigmas, errors = zip(*got, strict=True)
     return np.array(losses), np.array(residuals), sigmas[0], np.array(errors)
 

@@ -143,7 +143,8 @@ def stack(trees):
 
 def take(tree, index):
     """``tree``'s leaves at ``index`` along their leading axis, as host arrays (no compiled
-    gather per leaf shape); ``index`` an int or an integer array."""
+    gather per leaf shape); ``index`` an int or an integer array. An int gives read-only views
+    (numpy scalars for 1-D leaves); a leaf on a device is copied to the host whole first."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
 
 

@@ -392,7 +392,9 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
             busy = sum(k is not None for k in slot_member)
             t_chunk = _time.perf_counter()
             states, obs = engine.run_chunk(states, params, chunk)
-            _Signals.critical, consistent = main, False
+            consistent = False
+            if main:
+                _Signals.critical = True
             err, t_all = np.asarray(states.error), np.asarray(states.time, float)
             t_chunk = _time.perf_counter() - t_chunk
             if compile_wall is None:
@@ -465,7 +467,8 @@ def rollout(engine: BatchEngine, members: list[Member], protocol: Protocol,
                 checkpoint(snapshot_progress())
                 last_checkpoint = _time.perf_counter()
     except KeyboardInterrupt:
-        _Signals.critical = main
+        if main:
+            _Signals.critical = True
         if checkpoint is not None and consistent:
             checkpoint(snapshot_progress())
         for m, k in enumerate(slot_member):
@@ -493,33 +496,44 @@ def _on_signal(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def in_threads(fn: Callable, jobs: list[tuple]) -> list:
-    """``[fn(*job) for job in jobs]``, each job in its own thread (e.g. one per device), in
-    order. A KeyboardInterrupt (Ctrl-C, or SIGTERM under :func:`terminate_as_interrupt`) stops
-    every job's rollout at its next chunk; it is raised here once all threads have ended. A
-    job's exception is raised after the others end.
+def in_threads(fn: Callable, lanes: list[list[tuple]]) -> list[list]:
+    """``[[fn(*job) for job in lane] for lane in lanes]``, each lane in its own thread (e.g.
+    one per device; ``fn`` places its own work there), its jobs in turn. A KeyboardInterrupt
+    (Ctrl-C, or SIGTERM under :func:`terminate_as_interrupt`) stops every lane at its running
+    rollout's next chunk, or before its next job, and is raised here once all threads have
+    ended. A job's exception ends its lane and is raised after the other lanes end.
 
     Example::
 
-        losses = in_threads(lambda d: run_on(d), [(d,) for d in jax.devices()])
+        in_threads(lambda d, k: run_on(d, k), [[(d, 0), (d, 2)], [(e, 1), (e, 3)]])
     """
-    if len(jobs) <= 1:
-        return [fn(*job) for job in jobs]
+    def lane(jobs):
+        out = []
+        for job in jobs:
+            if _Signals.pending is not None:
+                raise KeyboardInterrupt("signal")
+            out.append(fn(*job))
+        return out
+
+    if len(lanes) <= 1:
+        return [[fn(*job) for job in jobs] for jobs in lanes]
     from concurrent.futures import ThreadPoolExecutor, wait
 
-    _Signals.workers += 1
+    futures = []
     try:
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            futures = [pool.submit(fn, *job) for job in jobs]
+        _Signals.workers += 1
+        with ThreadPoolExecutor(len(lanes)) as pool:
             while True:
                 try:
+                    while len(futures) < len(lanes) and _Signals.pending is None:
+                        futures.append(pool.submit(lane, lanes[len(futures)]))
                     wait(futures)
                     break
                 except KeyboardInterrupt:  # no handler installed: tell the workers
                     _Signals.pending = signal.SIGINT
-        interrupted = _Signals.pending is not None
+        interrupted = _Signals.pending is not None or len(futures) < len(lanes)
     finally:
-        _Signals.workers -= 1
+        _Signals.workers = max(0, _Signals.workers - 1)  # an interrupt may precede the += 1
         if not _Signals.workers:
             _Signals.pending = None
     if interrupted:

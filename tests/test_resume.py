@@ -188,8 +188,9 @@ def test_an_interrupted_sweep_marks_its_live_members_and_resumes_them(tmp_path, 
 
 def test_a_signal_stops_every_threads_rollout_and_is_raised_once_they_end(whole):
     """Under terminate_as_interrupt, a SIGTERM while two runs go on in in_threads' workers ends
-    each at its next chunk ("interrupted", before the whole run's end) and is raised as one
-    KeyboardInterrupt after both threads end; without a signal the results come in order."""
+    each at its next chunk ("interrupted", before the whole run's end), starts no lane's next
+    job, and is raised as one KeyboardInterrupt after both threads end; without a signal the
+    results come in order, lane by lane."""
     from snowjax.rollout import in_threads, terminate_as_interrupt
     from snowjax.run import run
 
@@ -208,8 +209,8 @@ def test_a_signal_stops_every_threads_rollout_and_is_raised_once_they_end(whole)
         return k, got[k].status
 
     with terminate_as_interrupt(), pytest.raises(KeyboardInterrupt):
-        in_threads(job, [(0, 2), (1, -1)])
-    assert sorted(got) == [0, 1]
+        in_threads(job, [[(0, 2), (2, -1)], [(1, -1)]])
+    assert sorted(got) == [0, 1]  # lane 0's second job was not started
     for res in got.values():
         assert res.status == "interrupted" and len(res.times) < n_whole
-    assert in_threads(lambda k: k * k, [(3,), (4,)]) == [9, 16]
+    assert in_threads(lambda k: k * k, [[(3,), (4,)], [(5,)]]) == [[9, 16], [25]]
