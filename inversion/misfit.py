@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from inversion.profiles import VelocityProfile
+from snowjax.state import on_device
 
 __all__ = [
     "simulated_profile",
@@ -71,8 +72,7 @@ class SimulatedProfile(NamedTuple):
 def simulated_profile(p) -> SimulatedProfile:
     """The misfit's view of a recording's profiles ``p`` (height, velocity, velocity_std [M],
     flow_height [])."""
-    return SimulatedProfile(jnp.asarray(p.height), jnp.asarray(p.velocity),
-                            jnp.asarray(p.velocity_std), jnp.asarray(p.flow_height))
+    return SimulatedProfile(*on_device((p.height, p.velocity, p.velocity_std, p.flow_height)))
 
 
 class MisfitTerms(NamedTuple):

@@ -29,7 +29,7 @@ from .setup import Column, Start, bond_all_contacts, build_column, initial_veloc
 from .space import strip
 from .spec import RunSpec
 from .stability import check_time_step
-from .state import ContactHistory, ErrorCode, State
+from .state import ContactHistory, ErrorCode, State, as_array, on_device
 from .step import kinetic_energy, needs_rebuild, simulator
 from .table import bonded_rows, bonded_rows_of_pairs, remap_table_history
 
@@ -137,7 +137,7 @@ def stack(trees):
     Stacked on the host and put on the device once per leaf: an eager ``jnp.stack`` compiles
     one small program per leaf shape and count, in every process (docs/PERFORMANCE.md).
     """
-    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])),
+    return jax.tree_util.tree_map(lambda *xs: on_device(np.stack([np.asarray(x) for x in xs])),
                                   *trees)
 
 
@@ -194,7 +194,7 @@ class BatchEngine:
         self._chunks: dict = {}
         rule, system = self.rule, self.system
         self._snap = jax.jit(jax.vmap(lambda s, p: snapshot(s, system, p.at(s.time), cfg, rule)))
-        self.start = None
+        self._start = None
         if column is not None:
             self._retarget(spec)
 
@@ -203,9 +203,15 @@ class BatchEngine:
         self.total_mass = float(jnp.sum(jnp.where(self.system.mobile, self.system.mass, 0.0)))
         self.sigma_ref = spec_sigma_ref(spec, self.total_mass)
         if getattr(self, "_table", None) is None:
-            self._table = self.sim.builder.allocate(jnp.asarray(self.column.position,
-                                                                self.dtype))
-        self.start = self.start_state(spec.start)
+            self._table = self.sim.builder.allocate(as_array(self.column.position, self.dtype))
+        self._start = None  # made on first use: a warm-started engine never needs it
+
+    @property
+    def start(self) -> State:
+        """The common start of the base run (:meth:`start_state` of ``spec.start``)."""
+        if self._start is None:
+            self._start = self.start_state(self.spec.start)
+        return self._start
 
     def with_spec(self, spec: RunSpec) -> BatchEngine:
         """This engine (compiled chunks shared) with another base run on the same set-up."""
@@ -243,7 +249,7 @@ class BatchEngine:
         if np.shape(ws.radius) != radius.shape or not np.allclose(ws.radius, radius):
             raise ValueError("warm start does not belong to this column: its radii differ from "
                              f"the packing ({np.shape(ws.radius)} disks vs {radius.shape})")
-        position = jnp.asarray(ws.position, self.dtype)
+        position = as_array(ws.position, self.dtype)
         builder = self.sim.builder
         bonded = bonded_rows_of_pairs(ws.pairs, ws.history.bond, builder.n_rows,
                                       builder.n_total)
@@ -251,13 +257,14 @@ class BatchEngine:
         if bool(nbrs.did_buffer_overflow):
             nbrs = builder.allocate(position, bonded=bonded)
         state = self.sim.init_fn(position, ws.velocity, ws.angular_velocity, neighbors=nbrs)
-        old = ContactHistory(*(jnp.asarray(h, self.dtype) for h in ws.history))
-        flat, err = remap_history(jnp.asarray(ws.pairs), old, state.neighbors.idx,
+        old = ContactHistory(*(as_array(h, self.dtype) for h in ws.history))
+        flat, err = remap_history(on_device(np.asarray(ws.pairs)), old, state.neighbors.idx,
                                   int(radius.shape[0]))
         if int(err) != 0:
             raise ValueError("warm start: a bonded pair of the warm state is missing from the "
                              "new contact table")
-        history = ContactHistory(*(h.reshape(state.neighbors.nbr.shape) for h in flat))
+        history = ContactHistory(*(on_device(np.asarray(h).reshape(state.neighbors.nbr.shape))
+                                   for h in flat))
         step = int(round(float(ws.time) / self.config.dt))
         return state._replace(history=history, time=jnp.asarray(step * self.config.dt,
                                                                 self.dtype),
@@ -271,11 +278,10 @@ class BatchEngine:
         """Stack member States (host or device arrays) onto one table size: members whose
         table is smaller than the largest are rebuilt into a table of that size."""
         caps = _largest([s.neighbors for s in states])
-        template = _with_capacity(jax.tree_util.tree_map(jnp.asarray, states[0].neighbors),
-                                  *caps)
+        template = _with_capacity(on_device(states[0].neighbors), *caps)
         out = []
         for s in states:
-            s = jax.tree_util.tree_map(jnp.asarray, s)
+            s = on_device(s)
             same = _largest([s.neighbors]) == caps
             out.append(s if same else _rebuild_onto(self.sim.builder, s, template))
         return stack(out)
@@ -283,7 +289,7 @@ class BatchEngine:
     def conform(self, state, states, m: int):
         """``state`` on the table of slot ``m`` of the batch ``states`` (rebuilt into it, with
         its history remapped, when it comes from another table size)."""
-        s = jax.tree_util.tree_map(jnp.asarray, state)
+        s = on_device(state)
         one = jax.tree_util.tree_map(lambda x: x[m], states.neighbors)
         if jax.tree_util.tree_structure(s.neighbors) == jax.tree_util.tree_structure(one) and (
                 _largest([s.neighbors]) == _largest([one])):
@@ -413,10 +419,10 @@ def _with_capacity(table, k: int, kr: int, cap: int):
     """A placeholder table with the given row, reverse and cell capacities (a template for
     :meth:`snowjax.table.TableBuilder.rebuild`, which reads only its capacities)."""
     shape, rshape = (k, table.nbr.shape[-1]), (kr, table.nbr.shape[-1])
-    z = jnp.zeros(shape, table.nb_radius.dtype)
-    return type(table)(jnp.zeros(shape, jnp.int32), z, z, jnp.zeros(shape, bool),
-                       jnp.zeros(rshape, jnp.int32), jnp.zeros(rshape, jnp.int32),
-                       jnp.zeros((), bool), table.n_total, cap)
+    z = np.zeros(shape, table.nb_radius.dtype)  # host zeros: only their shapes are read
+    return type(table)(np.zeros(shape, np.int32), z, z, np.zeros(shape, bool),
+                       np.zeros(rshape, np.int32), np.zeros(rshape, np.int32),
+                       np.zeros((), bool), table.n_total, cap)
 
 
 def _rebuild_onto(builder, s, template):

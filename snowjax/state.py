@@ -11,9 +11,38 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["System", "ContactHistory", "State", "ErrorCode", "describe_error"]
+__all__ = ["System", "ContactHistory", "State", "ErrorCode", "describe_error", "on_device",
+           "as_array"]
+
+
+def on_device(tree):
+    """``tree`` with its host leaves (numpy arrays, scalars) put on the default device; JAX
+    arrays and tracers pass unchanged. Unlike ``jnp.asarray``, which compiles one small
+    program per shape for a numpy array (JAX 0.10), it compiles nothing.
+
+    Example::
+
+        on_device({"x": np.zeros(3)})["x"]  # a float32 jax.Array
+    """
+    return jax.tree_util.tree_map(lambda x: x if isinstance(x, jax.Array) else jax.device_put(x),
+                                  tree)
+
+
+def as_array(x, dtype):
+    """``x`` as a JAX array of ``dtype``: ``jnp.asarray(x, dtype)`` without a compiled program
+    for host input (cast by numpy, rounding to nearest as XLA does).
+
+    Example::
+
+        as_array(np.arange(3.0), jnp.float32)
+    """
+    if isinstance(x, jax.Array):
+        return x if x.dtype == jnp.dtype(dtype) else x.astype(dtype)
+    return jax.device_put(np.asarray(x, jnp.dtype(dtype)))
 
 
 class System(NamedTuple):
@@ -52,7 +81,7 @@ class ContactHistory(NamedTuple):
 
     @classmethod
     def zeros(cls, shape, dtype) -> ContactHistory:
-        z = jnp.zeros(shape, dtype)
+        z = as_array(np.zeros(shape, jnp.dtype(dtype)), dtype)
         return cls(z, z, z, z, z)
 
 

@@ -23,7 +23,7 @@ from .barrier import stored
 from .forces import PairEnd, pair_law
 from .params import Config, ParameterError
 from .space import strip
-from .state import ContactHistory, ErrorCode, State, System
+from .state import ContactHistory, ErrorCode, State, System, as_array
 from .table import (
     TableBuilder,
     bonded_rows,
@@ -118,9 +118,9 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
 
     def init_fn(position, velocity, omega=None, extra_capacity: int = 0, history=None,
                 neighbors=None):
-        position = jnp.asarray(position, dtype)
-        velocity = jnp.asarray(velocity, dtype)
-        omega = jnp.zeros((n,), dtype) if omega is None else jnp.asarray(omega, dtype)
+        position = as_array(position, dtype)
+        velocity = as_array(velocity, dtype)
+        omega = as_array(np.zeros((n,), dtype) if omega is None else omega, dtype)
         nbrs = builder.allocate(position, extra_capacity) if neighbors is None else neighbors
         if history is None:
             history = ContactHistory.zeros(nbrs.nbr.shape, dtype)
@@ -131,13 +131,13 @@ def simulator(system: System, config: Config, rule, auto_rebuild: bool = True) -
             angular_velocity=omega,
             history=history,
             neighbors=nbrs,
-            displacement=jnp.zeros_like(position),
+            displacement=as_array(np.zeros(position.shape, dtype), dtype),
             band=builder.bands(position),
-            time=jnp.zeros((), dtype),
-            step=jnp.zeros((), jnp.int32),
+            time=as_array(np.zeros((), dtype), dtype),
+            step=as_array(np.zeros((), np.int32), jnp.int32),
             error=err,
-            criterion=jnp.zeros((), dtype),
-            rebuilds=jnp.zeros((), jnp.int32),
+            criterion=as_array(np.zeros((), dtype), dtype),
+            rebuilds=as_array(np.zeros((), np.int32), jnp.int32),
         )
 
     context = _Context(system, config, rule, n_rows, space, builder)

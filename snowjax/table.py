@@ -25,7 +25,7 @@ import numpy as np
 
 from .barrier import stored
 from .params import Config
-from .state import ContactHistory, ErrorCode
+from .state import ContactHistory, ErrorCode, on_device
 
 __all__ = ["ContactTable", "TableBuilder", "table_builder", "remap_table_history",
            "native_rebuild", "bonded_rows", "bonded_rows_of_pairs", "MIN_ROW_CAPACITY"]
@@ -76,11 +76,14 @@ class ContactTable:
     def idx(self):
         """[..., 2, K R] pair-list view: each pair once, lower index first (N: empty)."""
         n = self.n_total
-        row = jnp.broadcast_to(jnp.arange(self.nbr.shape[-1]), self.nbr.shape)
-        ok = self.nbr < n
-        i = jnp.where(ok, jnp.minimum(row, self.nbr), n).reshape(self.nbr.shape[:-2] + (-1,))
-        j = jnp.where(ok, jnp.maximum(row, self.nbr), n).reshape(i.shape)
-        return jnp.stack([i, j], axis=-2)
+        xp = jnp if isinstance(self.nbr, jax.core.Tracer) else np  # host: no compiled program
+        nbr = self.nbr if xp is jnp else np.asarray(self.nbr)
+        row = xp.broadcast_to(xp.arange(nbr.shape[-1]), nbr.shape)
+        ok = nbr < n
+        i = xp.where(ok, xp.minimum(row, nbr), n).reshape(nbr.shape[:-2] + (-1,))
+        j = xp.where(ok, xp.maximum(row, nbr), n).reshape(i.shape)
+        out = xp.stack([i, j], axis=-2)
+        return out if xp is jnp else on_device(out)  # int64 on the host: int32 without x64
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity: a static jit argument
@@ -121,8 +124,13 @@ class TableBuilder:
                                       self.n_bands, self.zone_bands, self.ground_ratio)
 
     def bands(self, position):
-        b = jnp.floor((position[:, 1] + self.y_offset) / self.band_height).astype(jnp.int32)
-        return jnp.clip(b, 0, self.n_bands - 1)
+        """[N] int32 height band of each disk (jit-able; host arithmetic for a concrete
+        ``position``, which compiles nothing)."""
+        xp = jnp if isinstance(position, jax.core.Tracer) else np
+        y = (position if xp is jnp else np.asarray(position))[:, 1]
+        b = xp.floor((y + self.y_offset) / self.band_height).astype(np.int32)
+        b = xp.clip(b, 0, self.n_bands - 1)
+        return b if xp is jnp else on_device(b)
 
     def allocate(self, position, extra_capacity: int = 0, bonded=None) -> ContactTable:
         """A table for ``position`` (host), sized from its fullest cell and rows plus head room

@@ -188,3 +188,62 @@ def test_the_packing_term_moves_a_claim_by_its_packings_spread(small):
     assert c[2, 2] == pytest.approx(2.0 * record["factor"] * 2.0 * shift[0] ** 2)
     assert c[2, 2] > 0
     assert np.count_nonzero(c) == 1
+
+
+TWO_LANES = """
+import dataclasses, json
+import jax
+import numpy as np
+from inversion.coordinates import to_unconstrained
+from inversion.fit import Evaluator
+from inversion.packings import packing_profiles
+from inversion.profiles import load_default
+from snowjax.cli import small_fit_settings
+from snowjax.engine import BatchEngine
+from snowjax.setup import build_column
+
+base, spec = small_fit_settings()
+spec = dataclasses.replace(spec, packings=(1,), spinup=1.0, average=0.3)
+col = build_column(base.config, base.seed)
+placed = {}
+
+class Placed(Evaluator):  # records the devices each packing's final states live on
+    def __call__(self, u, states=None, transient=1.0, progress=None):
+        out = super().__call__(u, states, transient, progress)
+        placed[int(self.base.seed)] = sorted(d.id for d in out[2].position.devices())
+        return out
+
+ev = Placed(load_default("front"), base, spec, column=col)
+u = to_unconstrained(np.array([1.0, 1.0, 0.4]))
+two, r_two, _, _ = packing_profiles(ev, u, spec)
+lanes = dict(placed)
+ev.engine = BatchEngine(col, base, devices=jax.devices()[:1])
+one, r_one, _, _ = packing_profiles(ev, u, spec)
+print(json.dumps({"devices": [d.id for d in jax.devices()], "lanes": lanes, "alone": placed,
+                  "two": two.tolist(), "one": one.tolist(),
+                  "r_two": r_two.tolist(), "r_one": r_one.tolist()}))
+"""
+
+
+def test_two_devices_run_the_packings_side_by_side_each_on_its_own_device():
+    """On two devices the packing term runs one thread per device, the fit's packing on the
+    first and packing 1 on the second, each engine's arrays on its own device; the numbers
+    are those of both packings run one after the other on one device."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", TWO_LANES], env=env, capture_output=True,
+                         text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["devices"] == [0, 1]
+    assert r["lanes"] == {"0": [0], "1": [1]}
+    assert r["alone"] == {"0": [0], "1": [0]}
+    assert np.all(np.isfinite(r["two"])) and np.ptp(r["two"]) > 0  # two different flows
+    np.testing.assert_array_equal(r["two"], r["one"])
+    np.testing.assert_array_equal(r["r_two"], r["r_one"])
