@@ -8,3 +8,10 @@ for s in 1 3 7; do
     --rules exact,smooth_w0.2,smooth_w0.05 2>&1 | grep -v "^E1224\|cpu_aot"
 done
 echo "# done $(date -u +%T)"
+# and the eta rows (no derivative under the exact rule)
+for s in 3 7; do for p in eta_a eta_f; do
+  echo "# scenario $s, $p, $(date -u +%T)"
+  PYTHONPATH=/tmp/w1 .venv/bin/python -P benchmarks/gradient_horizon.py --scenario $s --parameter $p \
+    --rules smooth_w0.2,smooth_w0.05 2>&1 | grep -v "^E1224\|cpu_aot"
+done; done
+echo "# done $(date -u +%T)"
