@@ -2,16 +2,23 @@
 
     python benchmarks/gradient_horizon.py [--scenario 1] [--parameter mu_g]
         [--rules exact,smooth_w0.2,smooth_w0.05] [--max-steps 5120] [--length 0.96 --height 0.8]
+        [--fd-steps 1e-5,1e-6,1e-7,1e-8,1e-9]
 
 A packed column (seed 0, fp64) at the scenario's (eta_a, eta_f, mu_g) and start, flowed for
 ``--spinup`` s with each rule; then the mean downslope velocity after n more steps, for n on a
 doubling grid from 10 to ``--max-steps``. At each n: the forward-mode derivative (``jax.jvp``,
-the same number ``jax.grad`` gives, memory flat in n) against the central finite difference of
-the same simulation with relative step 1e-6. The horizon is the largest n up to which every grid
-point agrees within 10 % (or within the difference's round-off, 64 eps |u| / h, where the
-derivative itself is ~0). One JSON line per (rule, n), then the summary line::
+the same number ``jax.grad`` gives, memory flat in n) against central finite differences of the
+same simulation, one per relative step of ``--fd-steps``. A point agrees when, for two
+neighbouring steps, both differences equal the derivative within 10 % (or within their
+round-off, 64 eps |u| / h, where the derivative itself is ~0): a converged difference that the
+derivative matches. A kink of the flow within one step (a contact or a bond event between
+theta - h and theta + h) spoils that step's difference, not a smaller one's; with a single
+step (``--fd-steps 1e-6``, the measure of 2026-12-18) a point agrees when that difference does.
+The horizon is the largest n up to which every grid point agrees. One JSON line per (rule, n),
+then the summary line::
 
-    {"horizon_steps": {"exact": N, "smooth_w0.05": N, ...}, "parameter": "mu_g", "system": "..."}
+    {"horizon_steps": {"exact": N, "smooth_w0.05": N, ...}, "parameter": "mu_g", "system": "...",
+     "fd_steps": [...], ...}
 
 Results and their reading: docs/RESULTS.md, "Gradient horizon".
 """
@@ -44,7 +51,16 @@ def main(argv=None):
     ap.add_argument("--height", type=float, default=0.8)
     ap.add_argument("--spinup", type=float, default=0.5, help="s of flow before the horizons")
     ap.add_argument("--tolerance", type=float, default=0.1)
+    ap.add_argument("--fd-steps", default="1e-5,1e-6,1e-7,1e-8,1e-9",
+                    help="relative steps of the central differences, largest first")
     a = ap.parse_args(argv)
+    try:
+        steps = sorted((float(x) for x in a.fd_steps.split(",")), reverse=True)
+    except ValueError:
+        raise SystemExit(f"--fd-steps: comma-separated relative steps, e.g. 1e-6,1e-7; got "
+                         f"{a.fd_steps!r}") from None
+    if not steps or min(steps) <= 0 or max(steps) >= 1:
+        raise SystemExit(f"--fd-steps: relative steps in (0, 1), got {a.fd_steps!r}")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -66,7 +82,7 @@ def main(argv=None):
     theta0 = jnp.asarray([sc.eta_a, sc.eta_f, sc.ground_friction], jnp.float64)
     k = PARAMETERS.index(a.parameter)
     direction = jnp.zeros(3, jnp.float64).at[k].set(1.0)
-    h = 1e-6 * float(theta0[k])
+    hs = [rel * float(theta0[k]) for rel in steps]
     label = (f"packed column {a.length} x {a.height} m, {col.n_mobile} disks, fp64, scenario "
              f"{a.scenario} (eta_a, eta_f, mu_g) = ({sc.eta_a}, {sc.eta_f}, "
              f"{sc.ground_friction}), {a.spinup} s of flow first")
@@ -105,23 +121,34 @@ def main(argv=None):
             t0 = time.perf_counter()
             ad = float(tangent(theta0, n))
             wall = time.perf_counter() - t0
-            (vp, ep), (vm, em) = value(theta0 + h * direction, n), value(theta0 - h * direction, n)
-            fd = (float(vp) - float(vm)) / (2 * h)
+            fds, agree, floors, clean = [], [], [], True
+            for h in hs:
+                (vp, ep), (vm, em) = (value(theta0 + h * direction, n),
+                                      value(theta0 - h * direction, n))
+                fd = (float(vp) - float(vm)) / (2 * h)
+                # below this the difference is round-off of the two velocities, not disagreement
+                floor = 64 * np.finfo(np.float64).eps * max(abs(float(vp)), abs(float(vm))) / h
+                fds.append(fd)
+                floors.append(floor)
+                agree.append(abs(ad - fd) <= max(a.tolerance * abs(fd), floor))
+                clean = clean and int(ep) == 0 and int(em) == 0
+            pairs = [i for i in range(len(hs) - 1) if agree[i] and agree[i + 1]]
+            ok = clean and (agree[0] if len(hs) == 1 else bool(pairs))
+            best = pairs[0] if pairs else int(np.argmin([abs(ad - f) for f in fds]))
+            fd, floor = fds[best], floors[best]
             err = abs(ad - fd) / max(abs(fd), 1e-300)
-            # below this the difference is round-off of the two velocities, not disagreement
-            floor = 64 * np.finfo(np.float64).eps * max(abs(float(vp)), abs(float(vm))) / h
-            ok = (abs(ad - fd) <= max(a.tolerance * abs(fd), floor) and int(ep) == 0
-                  and int(em) == 0)
             broken = broken or not ok
             if not broken:
                 horizon = n
             print(json.dumps({"rule": name, "steps": n, "ad": ad, "fd": fd, "rel_err": err,
+                              "fd_step": steps[best], "agrees": ok,
+                              "fd_by_step": dict(zip(map(str, steps), fds, strict=True)),
                               "velocity": float(vp), "round_off": floor,
                               "jvp_wall_s": round(wall, 2), "parameter": a.parameter}),
                   flush=True)
         horizons[name] = horizon
     print(json.dumps({"horizon_steps": horizons, "parameter": a.parameter, "system": label,
-                      "max_steps": a.max_steps, "tolerance": a.tolerance}))
+                      "max_steps": a.max_steps, "tolerance": a.tolerance, "fd_steps": steps}))
 
 
 if __name__ == "__main__":
