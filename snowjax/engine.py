@@ -194,7 +194,7 @@ class BatchEngine:
         self._chunks: dict = {}
         rule, system = self.rule, self.system
         self._snap = jax.jit(jax.vmap(lambda s, p: snapshot(s, system, p.at(s.time), cfg, rule)))
-        self._start = None
+        self.start = None
         if column is not None:
             self._retarget(spec)
 
@@ -204,14 +204,7 @@ class BatchEngine:
         self.sigma_ref = spec_sigma_ref(spec, self.total_mass)
         if getattr(self, "_table", None) is None:
             self._table = self.sim.builder.allocate(as_array(self.column.position, self.dtype))
-        self._start = None  # made on first use: a warm-started engine never needs it
-
-    @property
-    def start(self) -> State:
-        """The common start of the base run (:meth:`start_state` of ``spec.start``)."""
-        if self._start is None:
-            self._start = self.start_state(self.spec.start)
-        return self._start
+        self.start = self.start_state(spec.start)
 
     def with_spec(self, spec: RunSpec) -> BatchEngine:
         """This engine (compiled chunks shared) with another base run on the same set-up."""

@@ -33,15 +33,15 @@ def on_device(tree):
 
 
 def as_array(x, dtype):
-    """``x`` as a JAX array of ``dtype``: ``jnp.asarray(x, dtype)`` without a compiled program
-    for host input (cast by numpy, rounding to nearest as XLA does).
+    """``jnp.asarray(x, dtype)`` without a compiled program for host input ``x`` (cast by
+    numpy, rounding to nearest as XLA does); a JAX array goes through ``jnp.asarray``.
 
     Example::
 
         as_array(np.arange(3.0), jnp.float32)
     """
     if isinstance(x, jax.Array):
-        return x if x.dtype == jnp.dtype(dtype) else x.astype(dtype)
+        return jnp.asarray(x, dtype)
     return jax.device_put(np.asarray(x, jnp.dtype(dtype)))
 
 

@@ -124,13 +124,8 @@ class TableBuilder:
                                       self.n_bands, self.zone_bands, self.ground_ratio)
 
     def bands(self, position):
-        """[N] int32 height band of each disk (jit-able; host arithmetic for a concrete
-        ``position``, which compiles nothing)."""
-        xp = jnp if isinstance(position, jax.core.Tracer) else np
-        y = (position if xp is jnp else np.asarray(position))[:, 1]
-        b = xp.floor((y + self.y_offset) / self.band_height).astype(np.int32)
-        b = xp.clip(b, 0, self.n_bands - 1)
-        return b if xp is jnp else on_device(b)
+        """[N] int32 height band of each disk (jit-able; one compiled program when eager)."""
+        return _bands(position, self.y_offset, self.band_height, self.n_bands)
 
     def allocate(self, position, extra_capacity: int = 0, bonded=None) -> ContactTable:
         """A table for ``position`` (host), sized from its fullest cell and rows plus head room
@@ -159,6 +154,15 @@ class TableBuilder:
         """
         return _build(self, position, table.row_capacity, table.reverse_capacity,
                       table.cell_capacity, bonded)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _bands(position, y_offset: float, band_height: float, n_bands: int):
+    """The bands in XLA's arithmetic wherever they are computed: XLA divides by the constant
+    ``band_height`` as a product with its reciprocal, which numpy's division does not repeat
+    bit for bit, and a band is a floor."""
+    b = jnp.floor((position[:, 1] + y_offset) / band_height).astype(jnp.int32)
+    return jnp.clip(b, 0, n_bands - 1)
 
 
 def bonded_rows(table: ContactTable, bond):

@@ -273,3 +273,32 @@ def test_frames_of_two_table_sizes_coarse_grain_as_one():
         np.testing.assert_allclose(getattr(mixed, name), getattr(same, name), rtol=1e-10,
                                    atol=1e-12, err_msg=name)
     assert np.nanmax(same.pressure) > 0
+
+
+@pytest.mark.parametrize(("dtype", "radius"), [("float32", 0.035), ("float64", 0.04)])
+def test_a_start_states_bands_are_those_of_a_rebuild_at_the_band_edges(dtype, radius):
+    """The bands a State starts with (built eagerly) equal the ones the compiled rebuild
+    gives, for heights within 3 ulps of band edges where a true division and XLA's product
+    with the reciprocal floor to different bands (a host division broke this, session 40)."""
+    from tests.helpers import make_sim
+
+    cfg = Config(length=3.2, dt=2e-5, dtype=dtype)
+    dt = np.dtype(dtype)
+    _, sim = make_sim([radius] * 8, [True] * 8, cfg)
+    b = sim.builder
+    off, bh = dt.type(b.y_offset), dt.type(b.band_height)
+    ys = []
+    for k in range(2, 50):
+        for s in range(-3, 4):
+            y = dt.type(k * b.band_height - b.y_offset)
+            for _ in range(abs(s)):
+                y = np.nextafter(y, dt.type(np.inf if s > 0 else -np.inf))
+            if np.floor((y + off) / bh) != np.floor((y + off) * (dt.type(1) / bh)) \
+                    and 0.2 < y < 3.0 and len(ys) < 8:
+                ys.append(y)
+    assert len(ys) >= 3, f"only {len(ys)} band edges where the two divisions differ"
+    ys = ys + [dt.type(1.0)] * (8 - len(ys))
+    pos = np.array([[0.3 * j + 0.1, y] for j, y in enumerate(ys)], dtype=dt)
+    st = sim.init_fn(pos, np.zeros_like(pos))
+    rebuilt = jax.jit(sim.rebuild_fn)(st)
+    np.testing.assert_array_equal(np.asarray(st.band), np.asarray(rebuilt.band))
