@@ -936,18 +936,9 @@ print(json.dumps({"devices": len(jax.devices()), "two": two.tolist(), "one": one
 def test_an_odd_batch_is_padded_over_two_devices_and_gives_the_one_device_losses():
     """The curvature batch has 2C + 1 members: the evaluator pads it to a multiple of the
     device count (so all devices work) and drops the padding from every output."""
-    import json
-    import os
-    import subprocess
-    import sys
+    from tests.helpers import two_device_json
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", ODD_BATCH], env=env, capture_output=True,
-                         text=True, timeout=300, cwd=root)
-    assert out.returncode == 0, out.stderr[-3000:]
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r = two_device_json(ODD_BATCH, timeout=300)
     assert r["devices"] == 2 and r["batch"] == 3
     assert np.all(np.isfinite(r["two"])) and len(r["two"]) == 3
     np.testing.assert_allclose(r["two"], r["one"], rtol=1e-6)

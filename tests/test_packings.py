@@ -229,18 +229,9 @@ def test_two_devices_run_the_packings_side_by_side_each_on_its_own_device():
     """On two devices the packing term runs one thread per device, the fit's packing on the
     first and packing 1 on the second, each engine's arrays on its own device; the numbers
     are those of both packings run one after the other on one device."""
-    import json
-    import os
-    import subprocess
-    import sys
+    from tests.helpers import two_device_json
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", TWO_LANES], env=env, capture_output=True,
-                         text=True, timeout=600, cwd=root)
-    assert out.returncode == 0, out.stderr[-3000:]
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r = two_device_json(TWO_LANES)
     assert r["devices"] == [0, 1]
     assert r["lanes"] == {"0": [0], "1": [1]}
     assert r["alone"] == {"0": [0], "1": [0]}
