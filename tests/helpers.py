@@ -90,9 +90,10 @@ def load_benchmark(name: str):
     return mod
 
 
-def two_device_json(script: str, timeout: int = 600) -> dict:
+def two_device_json(script: str, timeout: int = 600, **env: str) -> dict:
     """Run ``script`` (Python source) in a subprocess with two host CPU devices, from the
-    repository root; its last line of output, parsed as JSON."""
+    repository root, with ``env`` added to its environment; its last line of output, parsed
+    as JSON."""
     import json
     import os
     import subprocess
@@ -100,7 +101,7 @@ def two_device_json(script: str, timeout: int = 600) -> dict:
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+               JAX_PLATFORMS="cpu", **env)
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
                          text=True, timeout=timeout, cwd=root)
     assert out.returncode == 0, out.stderr[-3000:]

@@ -2,7 +2,6 @@
 `snowjax sweep` command and its resume, and the batch split over two host devices."""
 
 import dataclasses
-import json
 import os
 import subprocess
 import sys
@@ -307,14 +306,11 @@ TWO_DEVICES = textwrap.dedent("""
 
 
 def test_batch_split_over_two_host_devices_matches_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               SNOWJAX_TESTS=ROOT, JAX_PLATFORMS="cpu")
+    from tests.helpers import two_device_json
+
     # a hang guard, not a speed check: alone it takes 166 s (2026-12-21); beside the other
     # test worker and a fit on the same two cores it ran past 300 s
-    out = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True,
-                         text=True, timeout=900, cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-3000:]
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r = two_device_json(TWO_DEVICES, timeout=900, SNOWJAX_TESTS=ROOT)
     assert r["devices"] == 2
     assert all(s != "pending" and not s.startswith("failed") for s in r["status"])
     # sub-batches of 1 per device against one batch of 2: the summation order differs and the
